@@ -1,0 +1,198 @@
+"""The paper's few-shot evaluation protocol (official code, reference §4).
+
+For every level of a perturbation grid:
+
+1. selection: each latent z runs ``n_select`` deterministic episodes; its mean return is recorded;
+2. the latent with the best mean is selected (few-shot budget: K × n_select test episodes);
+3. reporting: the selected latent runs ``n_report`` *fresh* episodes (environment seeds never used in
+   the selection phase); their mean is the reported return for that level.
+
+Episodes are rolled out in lock-step batches: one environment per episode, one batched policy call
+per control step for every environment still running. Levels are spread over worker processes
+(``workers``, default: every core) so an evaluation sweep keeps both cores of a laptop busy.
+
+The module knows nothing about tasks or agents: it takes ``make_env(level, seed)`` returning a
+dm_env environment and a *policy* with ``act(observations[N, D], latents[N], deterministic)``,
+``flatten(observation) -> [D]`` and ``num_latents``. For multi-process evaluation, pass
+``make_policy`` (a picklable zero-argument callable) instead of the policy object.
+
+Episode return = sum of task rewards from the first step to LAST. The official rollout adds one
+post-termination step's reward; that quirk is not copied.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as futures
+import multiprocessing
+import os
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import dm_env
+import numpy as np
+
+# Episode seeds are derived from (base seed, level index, phase, latent, episode): selection and
+# reporting episodes never share a seed, so reported episodes are fresh ones.
+SELECT_PHASE = 0
+REPORT_PHASE = 1
+
+
+def episode_seed(base_seed: int, level_index: int, phase: int, latent: int, episode: int) -> int:
+    """A stable 32-bit seed unique to one evaluation episode."""
+    seq = np.random.SeedSequence([int(base_seed), int(level_index), int(phase), int(latent),
+                                  int(episode)])
+    return int(seq.generate_state(1, dtype=np.uint32)[0])
+
+
+def rollout_batch(
+    envs: Sequence[dm_env.Environment],
+    policy: Any,
+    latents: Sequence[int],
+    *,
+    deterministic: bool = True,
+    max_steps: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Runs one episode in each env in lock-step; returns (returns[N], lengths[N])."""
+    n = len(envs)
+    latents = np.asarray(latents, dtype=np.int64)
+    if latents.shape != (n,):
+        raise ValueError(f"need one latent per environment, got {latents.shape} for {n} envs")
+    timesteps = [env.reset() for env in envs]
+    obs = np.stack([policy.flatten(ts.observation) for ts in timesteps])
+    returns = np.zeros(n)
+    lengths = np.zeros(n, dtype=np.int64)
+    running = np.ones(n, dtype=bool)
+    steps = 0
+    while running.any():
+        idx = np.flatnonzero(running)
+        actions = np.asarray(policy.act(obs[idx], latents[idx], deterministic=deterministic))
+        for j, i in enumerate(idx):
+            ts = envs[i].step(actions[j])
+            returns[i] += ts.reward
+            lengths[i] += 1
+            if ts.last():
+                running[i] = False
+            else:
+                obs[i] = policy.flatten(ts.observation)
+        steps += 1
+        if max_steps is not None and steps >= max_steps:
+            break
+    return returns, lengths
+
+
+def evaluate_level(
+    make_env: Callable[[float, int], dm_env.Environment],
+    policy: Any,
+    level: float,
+    level_index: int,
+    *,
+    n_select: int = 5,
+    n_report: int = 5,
+    seed: int = 0,
+    latents: Sequence[int] | None = None,
+) -> dict:
+    """Selection then reporting at one perturbation level. Returns a JSON-ready dict."""
+    if n_select < 1 or n_report < 1:
+        raise ValueError(f"n_select and n_report must be >= 1, got {n_select}, {n_report}")
+    latent_ids = list(range(policy.num_latents)) if latents is None else [int(z) for z in latents]
+    # Selection: every latent, n_select episodes each, all in one lock-step batch.
+    sel_latents = [z for z in latent_ids for _ in range(n_select)]
+    sel_seeds = [episode_seed(seed, level_index, SELECT_PHASE, z, e)
+                 for z in latent_ids for e in range(n_select)]
+    envs = [make_env(level, s) for s in sel_seeds]
+    sel_returns, sel_lengths = rollout_batch(envs, policy, sel_latents)
+    per_latent = sel_returns.reshape(len(latent_ids), n_select)
+    means = per_latent.mean(axis=1)
+    best = int(np.argmax(means))
+    selected = latent_ids[best]
+    # Reporting: fresh episodes (seeds from the report phase) of the selected latent.
+    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e) for e in range(n_report)]
+    envs = [make_env(level, s) for s in rep_seeds]
+    rep_returns, rep_lengths = rollout_batch(envs, policy, [selected] * n_report)
+    return {
+        "level": float(level),
+        "latents": latent_ids,
+        "select_returns": per_latent.tolist(),
+        "select_means": means.tolist(),
+        "select_seeds": sel_seeds,
+        "selected_latent": selected,
+        "report_returns": rep_returns.tolist(),
+        "report_seeds": rep_seeds,
+        "reported_return": float(rep_returns.mean()),
+        "env_steps": int(sel_lengths.sum() + rep_lengths.sum()),
+    }
+
+
+_WORKER: dict[str, Any] = {}
+
+
+def _worker_init(make_env, make_policy, num_threads: int) -> None:
+    import torch
+
+    torch.set_num_threads(num_threads)
+    _WORKER["make_env"] = make_env
+    _WORKER["policy"] = make_policy()
+
+
+def _evaluate_level_in_worker(level, level_index, kwargs):
+    return evaluate_level(_WORKER["make_env"], _WORKER["policy"], level, level_index, **kwargs)
+
+
+def evaluate_perturbation(
+    make_env: Callable[[float, int], dm_env.Environment],
+    levels: Sequence[float],
+    *,
+    policy: Any = None,
+    make_policy: Callable[[], Any] | None = None,
+    n_select: int = 5,
+    n_report: int = 5,
+    seed: int = 0,
+    workers: int | None = None,
+    progress: Callable[[int, int, dict], None] | None = None,
+) -> dict:
+    """The whole protocol over a level grid.
+
+    Give either ``policy`` (evaluated in this process) or ``make_policy`` (a picklable factory; the
+    levels are then spread over ``workers`` processes, default ``os.cpu_count()``).
+    ``progress(done, total, level_result)`` is called as levels finish.
+    """
+    if (policy is None) == (make_policy is None):
+        raise ValueError("give exactly one of policy= or make_policy=")
+    levels = [float(x) for x in levels]
+    kwargs = dict(n_select=n_select, n_report=n_report, seed=seed)
+    start = time.perf_counter()
+    results: list[dict | None] = [None] * len(levels)
+    if policy is not None:
+        for i, level in enumerate(levels):
+            results[i] = evaluate_level(make_env, policy, level, i, **kwargs)
+            if progress:
+                progress(i + 1, len(levels), results[i])
+    else:
+        workers = workers or os.cpu_count() or 1
+        workers = max(1, min(workers, len(levels)))
+        ctx = multiprocessing.get_context("spawn")
+        with futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                         initargs=(make_env, make_policy, 1)) as pool:
+            jobs = {pool.submit(_evaluate_level_in_worker, level, i, kwargs): i
+                    for i, level in enumerate(levels)}
+            for done, job in enumerate(futures.as_completed(jobs), start=1):
+                i = jobs[job]
+                results[i] = job.result()
+                if progress:
+                    progress(done, len(levels), results[i])
+    seconds = time.perf_counter() - start
+    env_steps = int(sum(r["env_steps"] for r in results))
+    return {
+        "levels": levels,
+        "n_select": n_select,
+        "n_report": n_report,
+        "seed": seed,
+        "per_level": results,
+        "selected_latent": [r["selected_latent"] for r in results],
+        "reported_return": [r["reported_return"] for r in results],
+        "select_means": [r["select_means"] for r in results],
+        "env_steps": env_steps,
+        "seconds": seconds,
+        "env_steps_per_second": env_steps / max(seconds, 1e-9),
+    }

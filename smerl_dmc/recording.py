@@ -1,0 +1,262 @@
+"""rerun recordings of every latent's rollout, for comparing behaviours offline.
+
+``collect_rollout`` runs one deterministic episode of one latent and buffers, per control step, the
+pose of every visible MuJoCo geom, the torso (or point) position, the task reward, the
+discriminator's log q(z|s'), the x-velocity and whether the perturbation is active.
+``write_recording`` sends all latents' buffers column-wise (one ``send_columns`` per entity and
+episode, the fast path of rerun 0.41) with a default blueprint: one 3D view per latent (2D for
+planar navigation) plus time series. Open the file with ``rerun FILE.rrd``.
+
+Entity tree, per latent k::
+
+    /latent_k/world/<geom>     static shape (Boxes3D, Ellipsoids3D, Capsules3D, ...) + Transform3D per step
+    /latent_k/world/path       static LineStrips3D of the whole torso path
+    /latent_k/world/body       Points3D: the torso / point at each step
+    /latent_k/reward           Scalars: task reward per step
+    /latent_k/disc_logp        Scalars: log q(z=k | s_{t+1})
+    /latent_k/x_velocity       Scalars
+    /latent_k/perturbation     Scalars: 1 while the perturbation acts, else 0
+    /latent_k/xy               (2D tasks) Points2D of the point, /latent_k/xy_path, /latent_k/walls
+
+Step 0 is the state after reset (reward 0); step t ≥ 1 is the state after the t-th action.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from typing import Any
+
+import numpy as np
+
+# mjtGeom
+_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 0, 2, 3, 4, 5, 6, 7
+_LATENT_COLORS = np.array([
+    [230, 80, 80], [60, 140, 230], [70, 180, 90], [240, 170, 40], [160, 90, 200],
+    [40, 190, 190], [200, 120, 60], [120, 120, 120], [230, 100, 180], [150, 180, 60],
+], dtype=np.uint8)
+
+
+def latent_color(k: int) -> np.ndarray:
+    return _LATENT_COLORS[k % len(_LATENT_COLORS)]
+
+
+@dataclasses.dataclass
+class Rollout:
+    """One latent's episode, buffered as arrays (T+1 states, T actions)."""
+
+    latent: int
+    geom_names: list[str]
+    geom_types: np.ndarray          # [G]
+    geom_sizes: np.ndarray          # [G, 3]
+    geom_rgba: np.ndarray           # [G, 4]
+    geom_xpos: np.ndarray           # [T+1, G, 3]
+    geom_xquat: np.ndarray          # [T+1, G, 4]  xyzw (rerun order)
+    body_xyz: np.ndarray            # [T+1, 3]
+    reward: np.ndarray              # [T+1]  (0 at step 0)
+    disc_logp: np.ndarray           # [T+1]  (nan at step 0)
+    x_velocity: np.ndarray          # [T+1]
+    perturbation_active: np.ndarray  # [T+1] float 0/1
+    task_return: float
+    planar_xy: bool = False
+
+    @property
+    def num_steps(self) -> int:
+        return len(self.reward) - 1
+
+
+def _visible_geoms(physics) -> list[int]:
+    model = physics.model
+    keep = []
+    for g in range(model.ngeom):
+        if model.geom_rgba[g, 3] == 0 or model.geom_group[g] >= 3:
+            continue
+        if model.geom_type[g] not in (_PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX):
+            continue
+        keep.append(g)
+    return keep
+
+
+def _quat_xyzw(xmat: np.ndarray) -> np.ndarray:
+    """Row-major 3x3 rotation matrices [..., 9] to quaternions [..., 4] in xyzw order."""
+    import mujoco
+
+    flat = xmat.reshape(-1, 9)
+    out = np.empty((len(flat), 4))
+    q = np.empty(4)
+    for i, m in enumerate(flat):
+        mujoco.mju_mat2Quat(q, m)
+        out[i] = (q[1], q[2], q[3], q[0])
+    return out.reshape(xmat.shape[:-1] + (4,))
+
+
+def collect_rollout(env, policy, latent: int, *, deterministic: bool = True,
+                    planar_xy: bool = False) -> Rollout:
+    """Runs one episode of ``latent``; ``env`` must expose ``physics``, ``measurements()`` and
+    ``perturbation`` (docs/interfaces.md)."""
+    ts = env.reset()
+    physics = env.physics
+    geoms = _visible_geoms(physics)
+    model = physics.model
+    names = []
+    for g in geoms:
+        name = model.id2name(g, "geom") or f"geom_{g}"
+        names.append(name.replace("/", "_"))
+    xpos, xmat, body, rew, logp, xvel, active = [], [], [], [], [], [], []
+
+    def snapshot(reward: float, lp: float):
+        physics_now = env.physics
+        m = env.measurements()
+        xpos.append(np.array(physics_now.data.geom_xpos[geoms]))
+        xmat.append(np.array(physics_now.data.geom_xmat[geoms]))
+        body.append(np.asarray(m["body_xyz"], dtype=float))
+        rew.append(reward)
+        logp.append(lp)
+        xvel.append(float(m["x_velocity"]))
+        pert = env.perturbation
+        active.append(float(pert.is_active(int(m["step"])) if pert is not None else 0.0))
+
+    snapshot(0.0, np.nan)
+    has_disc = hasattr(policy, "discriminator_log_prob")
+    z = np.array([latent])
+    total = 0.0
+    while not ts.last():
+        obs = policy.flatten(ts.observation)[None]
+        action = np.asarray(policy.act(obs, z, deterministic=deterministic))[0]
+        ts = env.step(action)
+        total += ts.reward
+        lp = np.nan
+        if has_disc:
+            lp = float(policy.discriminator_log_prob(policy.flatten(ts.observation)[None], z)[0])
+        snapshot(float(ts.reward), lp)
+    return Rollout(
+        latent=int(latent), geom_names=names,
+        geom_types=np.array(model.geom_type[geoms]), geom_sizes=np.array(model.geom_size[geoms]),
+        geom_rgba=np.array(model.geom_rgba[geoms]),
+        geom_xpos=np.stack(xpos), geom_xquat=_quat_xyzw(np.stack(xmat)),
+        body_xyz=np.stack(body), reward=np.array(rew), disc_logp=np.array(logp),
+        x_velocity=np.array(xvel), perturbation_active=np.array(active), task_return=total,
+        planar_xy=planar_xy,
+    )
+
+
+def _shape_archetype(rr, gtype: int, size: np.ndarray, rgba: np.ndarray):
+    color = (np.clip(rgba, 0, 1) * 255).astype(np.uint8)
+    if gtype == _BOX:
+        return rr.Boxes3D(half_sizes=[size], colors=[color], fill_mode="solid")
+    if gtype == _SPHERE:
+        return rr.Ellipsoids3D(half_sizes=[[size[0]] * 3], colors=[color], fill_mode="solid")
+    if gtype == _ELLIPSOID:
+        return rr.Ellipsoids3D(half_sizes=[size], colors=[color], fill_mode="solid")
+    if gtype == _CAPSULE:
+        return rr.Capsules3D(lengths=[2 * size[1]], radii=[size[0]],
+                             translations=[[0, 0, -size[1]]], colors=[color])
+    if gtype == _CYLINDER:
+        return rr.Cylinders3D(lengths=[2 * size[1]], radii=[size[0]], colors=[color],
+                              fill_mode="solid")
+    if gtype == _PLANE:  # infinite planes are clipped to a 20 m x 4 m strip
+        hx = size[0] if size[0] > 0 else 10.0
+        hy = min(size[1], 2.0) if size[1] > 0 else 2.0
+        return rr.Boxes3D(half_sizes=[[min(hx, 10.0), hy, 0.001]], colors=[color],
+                          fill_mode="solid")
+    raise ValueError(f"unsupported geom type {gtype}")
+
+
+def blueprint(latents: list[int], *, planar_xy: bool = False):
+    import rerun.blueprint as rrb
+
+    if planar_xy:
+        views = [rrb.Spatial2DView(origin=f"/latent_{k}", name=f"z={k}",
+                                   contents=[f"$origin/xy", f"$origin/xy_path", f"$origin/walls"])
+                 for k in latents]
+    else:
+        views = [rrb.Spatial3DView(origin=f"/latent_{k}/world", name=f"z={k}",
+                                   contents="$origin/**") for k in latents]
+    series = [
+        rrb.TimeSeriesView(name=name, origin="/",
+                           contents=[f"/latent_{k}/{name}" for k in latents])
+        for name in ("reward", "disc_logp", "x_velocity", "perturbation")
+    ]
+    return rrb.Blueprint(
+        rrb.Vertical(rrb.Grid(*views), rrb.Grid(*series), row_shares=[3, 2]),
+        rrb.TimePanel(timeline="step", play_state="paused"),
+        collapse_panels=True,
+    )
+
+
+def write_recording(path: str, rollouts: list[Rollout], *, dt: float,
+                    recording_id: str = "smerl", properties: dict[str, Any] | None = None) -> str:
+    """Writes all rollouts into one .rrd (atomically: a temp file renamed at the end)."""
+    import rerun as rr
+
+    if not rollouts:
+        raise ValueError("no rollouts to record")
+    planar = rollouts[0].planar_xy
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    tmp = f"{path}.tmp-{os.getpid()}"
+    bp = blueprint([r.latent for r in rollouts], planar_xy=planar)
+    with rr.RecordingStream("smerl_dmc", recording_id=recording_id) as rec:
+        rec.save(tmp, default_blueprint=bp)
+        rec.set_log_time_enabled(False)
+        if properties:
+            rec.send_property("run", rr.AnyValues(**{k: str(v) for k, v in properties.items()}))
+        for ro in rollouts:
+            k = ro.latent
+            color = latent_color(k)
+            T = len(ro.reward)
+            idx = [rr.TimeColumn("step", sequence=np.arange(T)),
+                   rr.TimeColumn("sim_time", duration=np.arange(T) * dt)]
+            base = f"/latent_{k}"
+            rec.log(f"{base}/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+            for g, name in enumerate(ro.geom_names):
+                ent = f"{base}/world/{name}"
+                rec.log(ent, _shape_archetype(rr, int(ro.geom_types[g]), ro.geom_sizes[g],
+                                              ro.geom_rgba[g]), static=True)
+                rec.send_columns(ent, idx, rr.Transform3D.columns(
+                    translation=ro.geom_xpos[:, g], quaternion=ro.geom_xquat[:, g]))
+            rec.log(f"{base}/world/path", rr.LineStrips3D([ro.body_xyz], colors=[color]),
+                    static=True)
+            rec.send_columns(f"{base}/world/body", idx,
+                             rr.Points3D.columns(positions=ro.body_xyz, radii=np.full(T, 0.05),
+                                                 colors=np.tile(color, (T, 1))))
+            for name, values in (("reward", ro.reward), ("disc_logp", ro.disc_logp),
+                                 ("x_velocity", ro.x_velocity),
+                                 ("perturbation", ro.perturbation_active)):
+                rec.log(f"{base}/{name}", rr.SeriesLines(colors=[color], names=[f"z={k}"]),
+                        static=True)
+                rec.send_columns(f"{base}/{name}", idx, rr.Scalars.columns(scalars=values))
+            if planar:
+                xy = ro.body_xyz[:, :2]
+                rec.log(f"{base}/xy_path", rr.LineStrips2D([xy], colors=[color]), static=True)
+                rec.send_columns(f"{base}/xy", idx, rr.Points2D.columns(
+                    positions=xy, radii=np.full(T, 0.1), colors=np.tile(color, (T, 1))))
+                boxes = [(ro.geom_xpos[0, g, :2], ro.geom_sizes[g, :2])
+                         for g in range(len(ro.geom_names)) if ro.geom_types[g] == _BOX]
+                if boxes:
+                    rec.log(f"{base}/walls", rr.Boxes2D(
+                        centers=[b[0] for b in boxes], half_sizes=[b[1] for b in boxes],
+                        colors=[[90, 90, 90]]), static=True)
+        rec.flush()
+    os.replace(tmp, path)
+    return path
+
+
+def read_scalar_series(path: str, entity: str) -> np.ndarray:
+    """Reads back a Scalars entity written by ``write_recording`` (ordered by step)."""
+    from rerun.chunk import RrdReader
+
+    steps, values = [], []
+    for chunk in RrdReader(path).stream():
+        if chunk.entity_path != entity or chunk.is_static:
+            continue
+        rb = chunk.to_record_batch()
+        steps.extend(rb.column("step").to_pylist())
+        values.extend(v[0] for v in rb.column("Scalars:scalars").to_pylist())
+    order = np.argsort(steps)
+    return np.asarray(values, dtype=float)[order]
+
+
+def entity_paths(path: str) -> set[str]:
+    from rerun.chunk import RrdReader
+
+    return {c.entity_path for c in RrdReader(path).stream()}

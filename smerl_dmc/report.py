@@ -1,0 +1,318 @@
+"""Tables and figures like the paper's, from run directories' evaluation JSONs.
+
+Inputs are *run records*: ``{"task", "method", "seed", "alpha", "eps_fraction", "label",
+"evals": {perturbation: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from run
+directories by ``load_run``. Outputs (PNG + markdown under ``out``):
+
+- ``robustness_<task>_<perturbation>.png`` + a markdown table: per method, the reported return
+  of the selected latent per level, mean over seeds with a ±0.5·std band (numpy ddof=0, as the
+  official plotting script) and a bootstrap 95% CI over seeds in the table (Figure 5);
+- ``latents_<task>_<perturbation>_<run>.md``: per-latent selection means per level with the
+  selected latent marked (Tables 4-9);
+- ``suboptimality_<task>_<perturbation>.png``: SMERL's reported return against the sub-optimality
+  of the selected latent on the unperturbed task, max_z R(z) − R(selected), a proxy for
+  R_M(π*_M) − R_M(π*_M') (Figure 8);
+- ``sensitivity_<task>_<perturbation>_{alpha,eps}.png``: SMERL curves per α (ε fixed) and per ε
+  (α fixed) when the runs vary them (Figures 6-7);
+- ``paths_<task>_<run>.png``: each latent's torso/point path from a recording (the README picture).
+"""
+
+from __future__ import annotations
+
+import glob
+import json
+import os
+from collections import defaultdict
+from collections.abc import Iterable, Sequence
+
+import numpy as np
+
+METHOD_LABELS = {
+    "sac": "SAC (1 Policy)",
+    "sac_k": "SAC (5 Policies)",
+    "diayn": "DIAYN",
+    "sac_diayn": "SAC+DIAYN",
+    "smerl": "SMERL",
+    "rarl": "RARL",
+}
+METHOD_STYLE = {  # official plotting script's markers; SMERL black and thick
+    "sac": dict(marker="o"), "sac_k": dict(marker="^"), "diayn": dict(marker="+"),
+    "sac_diayn": dict(marker="D"), "smerl": dict(marker="x", color="black", linewidth=2.5),
+    "rarl": dict(marker="s"),
+}
+PERTURBATION_XLABEL = {
+    "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
+    "motor": "motor-failure duration (steps)", "wall": "wall half-length",
+}
+
+
+def load_run(workdir: str) -> dict:
+    """A run record from a run directory (config.json + eval/*.json + recordings/*.paths.npz)."""
+    cfg_path = os.path.join(workdir, "config.json")
+    if not os.path.exists(cfg_path):
+        raise FileNotFoundError(f"{workdir} is not a run directory (no config.json)")
+    with open(cfg_path) as f:
+        cfg = json.load(f)
+    evals = {}
+    for p in sorted(glob.glob(os.path.join(workdir, "eval", "*.json"))):
+        with open(p) as f:
+            evals[os.path.splitext(os.path.basename(p))[0]] = json.load(f)
+    paths = None
+    found = sorted(glob.glob(os.path.join(workdir, "recordings", "*.paths.npz")))
+    if found:
+        with np.load(found[0]) as data:
+            paths = {int(k.split("_")[1]): data[k] for k in data.files if k.startswith("latent_")}
+    agent = cfg.get("agent", {})
+    return {
+        "workdir": workdir,
+        "task": cfg["task"],
+        "method": cfg["method"],
+        "seed": int(cfg.get("seed", 0)),
+        "alpha": agent.get("diversity_weight"),
+        "eps_fraction": agent.get("eps_fraction"),
+        "label": os.path.basename(os.path.normpath(workdir)),
+        "evals": evals,
+        "paths": paths,
+    }
+
+
+def bootstrap_ci(values: Sequence[float], *, n_boot: int = 2000, level: float = 0.95,
+                 seed: int = 0) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean (resampling the values, e.g. seeds)."""
+    v = np.asarray(values, dtype=float)
+    if len(v) == 1:
+        return float(v[0]), float(v[0])
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, len(v), size=(n_boot, len(v)))].mean(axis=1)
+    lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
+    return float(lo), float(hi)
+
+
+def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
+    """{method: {"levels", "per_seed" [S, L], "mean", "std", "ci_lo", "ci_hi", "seeds"}}"""
+    by_method: dict[str, list[dict]] = defaultdict(list)
+    for r in runs:
+        if r["task"] == task and perturbation in r["evals"]:
+            by_method[r["method"]].append(r)
+    out = {}
+    for method, rs in by_method.items():
+        levels = rs[0]["evals"][perturbation]["levels"]
+        for r in rs:
+            if r["evals"][perturbation]["levels"] != levels:
+                raise ValueError(f"{r['workdir']}: level grid differs from {rs[0]['workdir']}")
+        per_seed = np.array([r["evals"][perturbation]["reported_return"] for r in rs])
+        cis = [bootstrap_ci(per_seed[:, j]) for j in range(per_seed.shape[1])]
+        out[method] = {
+            "levels": levels,
+            "per_seed": per_seed,
+            "seeds": [r["seed"] for r in rs],
+            "mean": per_seed.mean(axis=0),
+            "std": per_seed.std(axis=0),  # ddof=0 like the official plots
+            "ci_lo": np.array([c[0] for c in cis]),
+            "ci_hi": np.array([c[1] for c in cis]),
+        }
+    return out
+
+
+def _method_order(methods: Iterable[str]) -> list[str]:
+    known = list(METHOD_LABELS)
+    return sorted(methods, key=lambda m: (known.index(m) if m in known else len(known), m))
+
+
+def robustness_table(agg: dict, task: str, perturbation: str) -> str:
+    methods = _method_order(agg)
+    levels = agg[methods[0]]["levels"]
+    head = "| level | " + " | ".join(
+        f"{METHOD_LABELS.get(m, m)} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
+    lines = [f"### {task} + {perturbation}: reported return of the selected latent",
+             "", "mean over seeds [bootstrap 95% CI]", "", head,
+             "|---|" + "---|" * len(methods)]
+    for j, lv in enumerate(levels):
+        cells = [f"{agg[m]['mean'][j]:.1f} [{agg[m]['ci_lo'][j]:.1f}, {agg[m]['ci_hi'][j]:.1f}]"
+                 for m in methods]
+        lines.append(f"| {lv:g} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for m in _method_order(agg):
+        a = agg[m]
+        x = np.asarray(a["levels"])
+        ax.plot(x, a["mean"], label=METHOD_LABELS.get(m, m), **METHOD_STYLE.get(m, {}))
+        ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.3,
+                        color=METHOD_STYLE.get(m, {}).get("color"))
+    ax.set_xlabel(PERTURBATION_XLABEL.get(perturbation, perturbation))
+    ax.set_ylabel("episode return (selected latent)")
+    ax.set_title(f"{task} + {perturbation}")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def latent_table(run: dict, perturbation: str) -> str:
+    ev = run["evals"][perturbation]
+    per_level = ev["per_level"]
+    latents = per_level[0]["latents"]
+    lines = [f"### {run['label']}: per-latent return, {run['task']} + {perturbation}", "",
+             "mean of the selection episodes; **bold** = the selected latent", "",
+             "| level | " + " | ".join(f"z={z}" for z in latents) + " | selected | reported |",
+             "|---|" + "---|" * (len(latents) + 2)]
+    for pl in per_level:
+        cells = []
+        for z, m in zip(pl["latents"], pl["select_means"], strict=True):
+            cells.append(f"**{m:.1f}**" if z == pl["selected_latent"] else f"{m:.1f}")
+        lines.append(f"| {pl['level']:g} | " + " | ".join(cells)
+                     + f" | {pl['selected_latent']} | {pl['reported_return']:.1f} |")
+    return "\n".join(lines) + "\n"
+
+
+def suboptimality_points(runs: Iterable[dict], task: str, perturbation: str):
+    """(sub-optimality on the unperturbed task, reported return) per level and SMERL run."""
+    xs, ys = [], []
+    for r in runs:
+        if r["task"] != task or r["method"] != "smerl" or perturbation not in r["evals"]:
+            continue
+        ev = r["evals"][perturbation]
+        base = ev.get("unperturbed_select_means")
+        if base is None:
+            continue
+        base = np.asarray(base)
+        for pl in ev["per_level"]:
+            xs.append(float(base.max() - base[pl["latents"].index(pl["selected_latent"])]))
+            ys.append(pl["reported_return"])
+    return np.array(xs), np.array(ys)
+
+
+def suboptimality_plot(runs, task, perturbation, path) -> str | None:
+    xs, ys = suboptimality_points(runs, task, perturbation)
+    if len(xs) == 0:
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    ax.scatter(xs, ys, color="black", marker="x")
+    ax.set_xlabel("sub-optimality on the train task: max_z R(z) − R(selected)")
+    ax.set_ylabel("SMERL reported return")
+    ax.set_title(f"{task} + {perturbation}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
+    """SMERL curves grouped by α (for fixed ε) and by ε (for fixed α) where the runs vary them."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    smerl = [r for r in runs if r["task"] == task and r["method"] == "smerl"
+             and perturbation in r["evals"]]
+    written = []
+    for vary, fixed in (("alpha", "eps_fraction"), ("eps_fraction", "alpha")):
+        groups: dict[float, dict[float, list[dict]]] = defaultdict(lambda: defaultdict(list))
+        for r in smerl:
+            groups[r[fixed]][r[vary]].append(r)
+        for fixed_value, by_value in groups.items():
+            if len(by_value) < 2:
+                continue
+            fig, ax = plt.subplots(figsize=(6, 4))
+            for value in sorted(by_value):
+                rs = by_value[value]
+                x = rs[0]["evals"][perturbation]["levels"]
+                y = np.mean([r["evals"][perturbation]["reported_return"] for r in rs], axis=0)
+                name = "α" if vary == "alpha" else "ε"
+                ax.plot(x, y, marker="o", label=f"{name}={value:g} (n={len(rs)})")
+            fixed_name = "ε" if vary == "alpha" else "α"
+            ax.set_title(f"SMERL {task} + {perturbation}, {fixed_name}={fixed_value:g}")
+            ax.set_xlabel(PERTURBATION_XLABEL.get(perturbation, perturbation))
+            ax.set_ylabel("episode return (selected latent)")
+            ax.legend(fontsize=8)
+            fig.tight_layout()
+            tag = "alpha" if vary == "alpha" else "eps"
+            path = os.path.join(out, f"sensitivity_{task}_{perturbation}_{tag}.png")
+            fig.savefig(path, dpi=120)
+            plt.close(fig)
+            written.append(path)
+    return written
+
+
+def paths_plot(run: dict, path: str) -> str | None:
+    if not run.get("paths"):
+        return None
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from smerl_dmc.recording import latent_color
+
+    planar = run["task"] == "nav2d"
+    fig, ax = plt.subplots(figsize=(5, 5) if planar else (8, 3))
+    for k, xyz in sorted(run["paths"].items()):
+        xy = xyz[:, [0, 1]] if planar else xyz[:, [0, 2]]
+        ax.plot(xy[:, 0], xy[:, 1], color=latent_color(k) / 255, label=f"z={k}", linewidth=2)
+        ax.plot(xy[-1, 0], xy[-1, 1], "o", color=latent_color(k) / 255)
+    if planar:
+        ax.plot([0], [0], "ks")
+        ax.add_patch(__import__("matplotlib.patches").patches.Circle(
+            (3.5, 3.5), 0.5, fill=False, linestyle="--", color="gray"))
+        ax.set_aspect("equal")
+        ax.set_xlim(-4, 4)
+        ax.set_ylim(-4, 4)
+    ax.set_xlabel("x")
+    ax.set_ylabel("y" if planar else "torso z")
+    ax.set_title(f"{run['label']}: latent paths")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def make_report(runs: list[dict], out: str) -> dict[str, list[str]]:
+    """Writes every table and figure the runs support; returns {"png": [...], "md": [...]}."""
+    os.makedirs(out, exist_ok=True)
+    written: dict[str, list[str]] = {"png": [], "md": []}
+    tasks_perts = sorted({(r["task"], p) for r in runs for p in r["evals"]})
+    md = ["# SMERL report", ""]
+    for task, pert in tasks_perts:
+        agg = aggregate(runs, task, pert)
+        md.append(robustness_table(agg, task, pert))
+        written["png"].append(robustness_plot(agg, task, pert,
+                                              os.path.join(out, f"robustness_{task}_{pert}.png")))
+        sub = suboptimality_plot(runs, task, pert, os.path.join(out,
+                                                                f"suboptimality_{task}_{pert}.png"))
+        if sub:
+            written["png"].append(sub)
+        written["png"].extend(sensitivity_plots(runs, task, pert, out))
+        for r in runs:
+            if r["task"] == task and pert in r["evals"] and r["method"] != "sac":
+                table = latent_table(r, pert)
+                p = os.path.join(out, f"latents_{task}_{pert}_{r['label']}.md")
+                with open(p, "w") as f:
+                    f.write(table)
+                written["md"].append(p)
+                if r["method"] == "smerl":
+                    md.append(table)
+    for r in runs:
+        p = paths_plot(r, os.path.join(out, f"paths_{r['task']}_{r['label']}.png"))
+        if p:
+            written["png"].append(p)
+    summary = os.path.join(out, "report.md")
+    with open(summary, "w") as f:
+        f.write("\n".join(md))
+    written["md"].insert(0, summary)
+    return written

@@ -1,0 +1,123 @@
+"""The few-shot selection protocol, with a scripted policy whose latents have known returns."""
+
+import dm_env
+import numpy as np
+import pytest
+from dm_env import specs
+
+from smerl_dmc import evaluation
+
+K = 4
+
+
+def true_return(level: float, latent: int) -> float:
+    # Latent 3 is best unperturbed; latent 1 wins for larger levels; latent 0 for the largest.
+    table = {0.0: [1.0, 2.0, 0.5, 5.0], 1.0: [1.0, 4.0, 0.5, 3.0], 2.0: [6.0, 4.0, 0.5, 3.0]}
+    return table[level][latent]
+
+
+class ScriptedEnv(dm_env.Environment):
+    """3-step episodes; per-step reward = known latent value / 3 + small seed-dependent noise."""
+
+    seeds_used: list = []
+
+    def __init__(self, level, seed):
+        self.level, self.seed = level, seed
+        self._noise = np.random.default_rng(seed).normal(0, 0.01)
+        self._t = 0
+        ScriptedEnv.seeds_used.append((level, seed))
+
+    def reset(self):
+        self._t = 0
+        return dm_env.restart({"o": np.zeros(1)})
+
+    def step(self, action):
+        self._t += 1
+        latent = int(round(action[0]))
+        r = true_return(self.level, latent) / 3 + self._noise
+        if self._t == 3:
+            return dm_env.termination(r, {"o": np.zeros(1)})
+        return dm_env.transition(r, {"o": np.zeros(1)})
+
+    def observation_spec(self):
+        return {"o": specs.Array((1,), np.float64)}
+
+    def action_spec(self):
+        return specs.BoundedArray((1,), np.float64, -10, 10)
+
+
+class LatentEchoPolicy:
+    num_latents = K
+
+    def flatten(self, obs):
+        return obs["o"]
+
+    def act(self, obs, latents, deterministic=True):
+        assert deterministic
+        return latents[:, None].astype(float)
+
+
+def noise(seed):
+    return np.random.default_rng(seed).normal(0, 0.01)
+
+
+def test_selection_picks_best_latent_and_reports_fresh_episodes():
+    ScriptedEnv.seeds_used = []
+    levels = [0.0, 1.0, 2.0]
+    out = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=LatentEchoPolicy(),
+                                           n_select=3, n_report=4, seed=7)
+    assert out["selected_latent"] == [3, 1, 0]
+    for i, pl in enumerate(out["per_level"]):
+        assert len(pl["select_returns"]) == K and all(len(x) == 3 for x in pl["select_returns"])
+        for z in range(K):
+            expected = [true_return(levels[i], z) + 3 * noise(s)
+                        for s in pl["select_seeds"][z * 3:(z + 1) * 3]]
+            np.testing.assert_allclose(pl["select_returns"][z], expected, atol=1e-12)
+        # Reported episodes are fresh: their seeds never appear in the selection phase.
+        assert not set(pl["report_seeds"]) & set(pl["select_seeds"])
+        assert len(set(pl["report_seeds"])) == 4
+        expected = np.mean([true_return(levels[i], pl["selected_latent"]) + 3 * noise(s)
+                            for s in pl["report_seeds"]])
+        assert pl["reported_return"] == pytest.approx(expected, abs=1e-12)
+        assert pl["env_steps"] == 3 * (K * 3 + 4)
+    # Every env was built at its level, one per episode.
+    assert len(ScriptedEnv.seeds_used) == len(levels) * (K * 3 + 4)
+
+
+def test_same_seed_same_episodes_and_different_seed_differs():
+    a = evaluation.evaluate_perturbation(ScriptedEnv, [0.0], policy=LatentEchoPolicy(), seed=1)
+    b = evaluation.evaluate_perturbation(ScriptedEnv, [0.0], policy=LatentEchoPolicy(), seed=1)
+    c = evaluation.evaluate_perturbation(ScriptedEnv, [0.0], policy=LatentEchoPolicy(), seed=2)
+    assert a["per_level"] == b["per_level"]
+    assert a["per_level"][0]["select_seeds"] != c["per_level"][0]["select_seeds"]
+
+
+def make_policy():
+    return LatentEchoPolicy()
+
+
+def test_worker_processes_give_the_same_result():
+    levels = [0.0, 1.0, 2.0]
+    serial = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=LatentEchoPolicy(),
+                                              seed=3)
+    parallel = evaluation.evaluate_perturbation(ScriptedEnv, levels, make_policy=make_policy,
+                                                seed=3, workers=2)
+    assert serial["per_level"] == parallel["per_level"]
+
+
+def test_rollout_batch_stops_each_env_at_its_own_last_step():
+    class Short(ScriptedEnv):
+        def step(self, action):
+            ts = super().step(action)
+            return ts if self.seed != 1 else dm_env.termination(ts.reward, ts.observation)
+
+    envs = [Short(0.0, 0), Short(0.0, 1)]
+    returns, lengths = evaluation.rollout_batch(envs, LatentEchoPolicy(), [3, 3])
+    assert list(lengths) == [3, 1]
+
+
+def test_bad_arguments():
+    with pytest.raises(ValueError, match="exactly one"):
+        evaluation.evaluate_perturbation(ScriptedEnv, [0.0])
+    with pytest.raises(ValueError, match="n_select"):
+        evaluation.evaluate_level(ScriptedEnv, LatentEchoPolicy(), 0.0, 0, n_select=0)

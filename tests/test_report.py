@@ -1,0 +1,102 @@
+"""Report: from synthetic run directories, PNGs and tables exist and the numbers equal the inputs."""
+
+import json
+import os
+import re
+
+import numpy as np
+import pytest
+
+from smerl_dmc import report
+
+LEVELS = [0.0, 0.1, 0.2]
+
+
+def write_run(root, name, *, task, method, seed, reported, select_means, alpha=10.0, eps=0.1,
+              perturbation="obstacle", paths=None):
+    wd = os.path.join(root, name)
+    os.makedirs(os.path.join(wd, "eval"))
+    with open(os.path.join(wd, "config.json"), "w") as f:
+        json.dump({"task": task, "method": method, "seed": seed,
+                   "agent": {"diversity_weight": alpha, "eps_fraction": eps}}, f)
+    per_level = []
+    for lv, rep, means in zip(LEVELS, reported, select_means, strict=True):
+        per_level.append({"level": lv, "latents": list(range(len(means))),
+                          "select_means": means, "selected_latent": int(np.argmax(means)),
+                          "reported_return": rep})
+    ev = {"levels": LEVELS, "per_level": per_level, "reported_return": list(reported),
+          "selected_latent": [p["selected_latent"] for p in per_level],
+          "unperturbed_select_means": select_means[0]}
+    with open(os.path.join(wd, "eval", f"{perturbation}.json"), "w") as f:
+        json.dump(ev, f)
+    if paths is not None:
+        os.makedirs(os.path.join(wd, "recordings"))
+        np.savez(os.path.join(wd, "recordings", "x.paths.npz"),
+                 **{f"latent_{k}": v for k, v in paths.items()})
+    return wd
+
+
+@pytest.fixture
+def runs(tmp_path):
+    rng = np.random.default_rng(0)
+    dirs = []
+    for method in ("sac", "smerl"):
+        for seed in range(3):
+            rep = (rng.normal(size=3) * 10 - (0 if method == "smerl" else 20)).round(3).tolist()
+            k = 1 if method == "sac" else 5
+            means = rng.normal(size=(3, k)).round(3).tolist()
+            paths = {z: rng.normal(size=(10, 3)) for z in range(k)} if seed == 0 else None
+            dirs.append(write_run(tmp_path / "runs", f"nav2d-{method}-s{seed}", task="nav2d",
+                                  method=method, seed=seed, reported=rep, select_means=means,
+                                  paths=paths, perturbation="wall"))
+    for alpha in (0.5, 10.0):
+        dirs.append(write_run(tmp_path / "runs", f"nav2d-smerl-a{alpha}", task="nav2d",
+                              method="smerl", seed=0, reported=[1.0, 2.0, 3.0],
+                              select_means=[[0.0] * 5] * 3, alpha=alpha, perturbation="wall"))
+    return [report.load_run(d) for d in dirs]
+
+
+def test_tables_equal_input_means_and_figures_exist(runs, tmp_path):
+    out = tmp_path / "report"
+    written = report.make_report(runs, str(out))
+    for p in written["png"]:
+        assert os.path.getsize(p) > 1000, p
+    names = {os.path.basename(p) for p in written["png"]}
+    assert {"robustness_nav2d_wall.png", "suboptimality_nav2d_wall.png",
+            "sensitivity_nav2d_wall_alpha.png", "paths_nav2d_nav2d-smerl-s0.png",
+            "paths_nav2d_nav2d-sac-s0.png"} <= names
+    text = open(out / "report.md").read()
+    rows = [line for line in text.splitlines() if re.match(r"\| [0-9.]+ \|", line)]
+    agg = report.aggregate(runs, "nav2d", "wall")
+    sac = np.array([r["evals"]["wall"]["reported_return"] for r in runs if r["method"] == "sac"])
+    np.testing.assert_allclose(agg["sac"]["mean"], sac.mean(0))
+    for j, line in enumerate(rows[:3]):
+        cells = [c.strip() for c in line.strip("|").split("|")]
+        assert float(cells[1].split()[0]) == pytest.approx(sac[:, j].mean(), abs=0.05)
+        smerl = np.array([r["evals"]["wall"]["reported_return"][j] for r in runs
+                          if r["method"] == "smerl"])
+        assert float(cells[2].split()[0]) == pytest.approx(smerl.mean(), abs=0.05)
+
+
+def test_latent_table_marks_selected_latent(runs):
+    run = next(r for r in runs if r["method"] == "smerl")
+    table = report.latent_table(run, "wall")
+    for pl in run["evals"]["wall"]["per_level"]:
+        z = pl["selected_latent"]
+        assert f"**{pl['select_means'][z]:.1f}**" in table
+
+
+def test_std_band_is_population_std_and_ci_brackets_mean(runs):
+    agg = report.aggregate(runs, "nav2d", "wall")["sac"]
+    np.testing.assert_allclose(agg["std"], agg["per_seed"].std(axis=0, ddof=0))
+    assert np.all(agg["ci_lo"] <= agg["mean"] + 1e-9) and np.all(agg["mean"] <= agg["ci_hi"] + 1e-9)
+
+
+def test_suboptimality_points(runs):
+    xs, ys = report.suboptimality_points(runs, "nav2d", "wall")
+    assert len(xs) == len(ys) > 0 and np.all(xs >= 0)
+
+
+def test_not_a_run_directory(tmp_path):
+    with pytest.raises(FileNotFoundError, match="not a run directory"):
+        report.load_run(str(tmp_path))
