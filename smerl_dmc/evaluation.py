@@ -4,8 +4,8 @@ For every level of a perturbation grid:
 
 1. selection: each latent z runs ``n_select`` deterministic episodes; its mean return is recorded;
 2. the latent with the best mean is selected (few-shot budget: K × n_select test episodes);
-3. reporting: the selected latent runs ``n_report`` *fresh* episodes (environment seeds never used in
-   the selection phase); their mean is the reported return for that level.
+3. reporting: the selected latent runs ``n_report`` *fresh* episodes (environment seeds never
+   used in the selection phase); their mean is the reported return for that level.
 
 Episodes are rolled out in lock-step batches: one environment per episode, one batched policy call
 per control step for every environment still running. Levels are spread over worker processes
@@ -107,7 +107,8 @@ def evaluate_level(
     best = int(np.argmax(means))
     selected = latent_ids[best]
     # Reporting: fresh episodes (seeds from the report phase) of the selected latent.
-    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e) for e in range(n_report)]
+    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
+                 for e in range(n_report)]
     envs = [make_env(level, s) for s in rep_seeds]
     rep_returns, rep_lengths = rollout_batch(envs, policy, [selected] * n_report)
     return {

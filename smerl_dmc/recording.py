@@ -9,7 +9,7 @@ planar navigation) plus time series. Open the file with ``rerun FILE.rrd``.
 
 Entity tree, per latent k::
 
-    /latent_k/world/<geom>     static shape (Boxes3D, Ellipsoids3D, Capsules3D, ...) + Transform3D per step
+    /latent_k/world/<geom>     static shape (Boxes3D, Capsules3D, ...) + Transform3D per step
     /latent_k/world/path       static LineStrips3D of the whole torso path
     /latent_k/world/body       Points3D: the torso / point at each step
     /latent_k/reward           Scalars: task reward per step
@@ -167,7 +167,7 @@ def blueprint(latents: list[int], *, planar_xy: bool = False):
 
     if planar_xy:
         views = [rrb.Spatial2DView(origin=f"/latent_{k}", name=f"z={k}",
-                                   contents=[f"$origin/xy", f"$origin/xy_path", f"$origin/walls"])
+                                   contents=["$origin/xy", "$origin/xy_path", "$origin/walls"])
                  for k in latents]
     else:
         views = [rrb.Spatial3DView(origin=f"/latent_{k}/world", name=f"z={k}",

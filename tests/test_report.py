@@ -1,4 +1,4 @@
-"""Report: from synthetic run directories, PNGs and tables exist and the numbers equal the inputs."""
+"""Report: from synthetic run directories, PNGs and tables exist, numbers equal the inputs."""
 
 import json
 import os
