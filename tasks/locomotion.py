@@ -1,0 +1,128 @@
+"""Locomotion tasks on the dm_control.suite robots: cheetah_goal, walker_velocity, hopper_velocity.
+
+Rewards and terminations follow the official SMERL environments (official_smerl_code.md §3):
+
+- ``cheetah_goal``: reward ``-|x - 3|``, terminate when ``|x - 3| < 0.5``; 500 steps of 0.05 s.
+- ``walker_velocity`` / ``hopper_velocity``: reward ``min(v_x, 5) + 1 - 1e-3 * |ctrl|^2`` with
+  ``v_x = dx / dt`` of the root x slide over the control step, terminate when unhealthy;
+  200 steps of 0.01 s. ``ctrl`` is the applied control (after clipping and after a motor-failure
+  perturbation zeroed entries, as the official code computes the cost on the zeroed action).
+
+Healthy rules (checked on the dm models, see docs/tasks.md "Healthy thresholds"):
+
+- walker: ``0.8 < torso z < 2.0`` and ``|pitch| < 1`` (official values, unchanged: the dm walker
+  stands at 1.3 m against Gym's 1.25 m);
+- hopper: state finite and ``|qpos (no root slides), qvel| < 100``, ``torso z > 0.7 * s``,
+  ``|pitch| < 0.2`` with ``s`` the ratio of the dm hopper's standing torso height to Gym's
+  (the dm hopper is smaller).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tasks.arenas import SUITE_FLOOR_FRICTION, PlanarArena
+from tasks.base import SmerlTask
+from tasks.robots import CHEETAH, HOPPER, WALKER, RobotSpec, SuiteRobot
+
+# Standing torso heights used to scale the hopper threshold (torso body frame, world z).
+GYM_HOPPER_STANDING_Z = 1.25
+DM_HOPPER_STANDING_Z = 1.0  # torso body pos in dm_control/suite/hopper.xml
+HOPPER_MIN_Z = 0.7 * DM_HOPPER_STANDING_Z / GYM_HOPPER_STANDING_Z  # 0.56
+
+
+class _SuiteRobotTask(SmerlTask):
+    def __init__(self, spec: RobotSpec, max_episode_steps: int):
+        arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION[spec.name])
+        robot = SuiteRobot(spec)
+        super().__init__(arena, robot, physics_timestep=spec.physics_timestep,
+                         substeps=spec.substeps, max_episode_steps=max_episode_steps)
+
+    def initialize_robot(self, physics, random_state):
+        self._robot.initialize_state(physics, random_state)
+
+    def body_xyz(self) -> np.ndarray:
+        return self._robot.torso_xyz()
+
+
+class CheetahGoal(_SuiteRobotTask):
+    """Run to x = 3 and stop there (reaching |x - 3| < 0.5 ends the episode)."""
+
+    task_name = "cheetah_goal"
+
+    def __init__(self, goal: float = 3.0, goal_radius: float = 0.5,
+                 max_episode_steps: int = 500):
+        super().__init__(CHEETAH, max_episode_steps)
+        self._goal = float(goal)
+        self._goal_radius = float(goal_radius)
+
+    @property
+    def goal(self) -> float:
+        return self._goal
+
+    def reward_and_termination(self):
+        d = abs(self._robot.x() - self._goal)
+        return -d, d < self._goal_radius
+
+
+class LocomotionVelocity(_SuiteRobotTask):
+    """Run forward: reward min(v_x, 5) + 1 - 1e-3 |ctrl|^2, terminate when unhealthy."""
+
+    def __init__(self, spec: RobotSpec, *, z_range: tuple[float, float], max_pitch: float,
+                 state_bound: float | None, max_episode_steps: int = 200,
+                 max_velocity: float = 5.0, alive_bonus: float = 1.0, ctrl_cost: float = 1e-3):
+        super().__init__(spec, max_episode_steps)
+        self.task_name = f"{spec.name}_velocity"
+        self._z_lo, self._z_hi = (float(z_range[0]), float(z_range[1]))
+        self._max_pitch = float(max_pitch)
+        self._state_bound = state_bound
+        self._max_velocity = float(max_velocity)
+        self._alive_bonus = float(alive_bonus)
+        self._ctrl_cost = float(ctrl_cost)
+        self._state_idx = None
+
+    def after_compile(self, physics, random_state):
+        super().after_compile(physics, random_state)
+        robot = self._robot
+        roots = {robot.spec.root_x, robot.spec.root_z}
+        qadr = [int(physics.bind(j).qposadr) for j in robot.joints if j.name not in roots]
+        dadr = [int(physics.bind(j).dofadr) for j in robot.joints]
+        data = physics.data.ptr
+        self._state_idx = (data.qpos, np.asarray(qadr, np.intp), data.qvel,
+                           np.asarray(dadr, np.intp))
+
+    def healthy(self) -> bool:
+        robot = self._robot
+        z = robot.torso_height()
+        pitch = robot.pitch()
+        ok = self._z_lo < z < self._z_hi and abs(pitch) < self._max_pitch
+        if ok and self._state_bound is not None:
+            qpos, qadr, qvel, dadr = self._state_idx
+            m = max(float(np.max(np.abs(qpos[qadr]))), float(np.max(np.abs(qvel[dadr]))))
+            ok = math.isfinite(m) and m < self._state_bound
+        return ok
+
+    def reward_and_termination(self):
+        ctrl = self._ctrl
+        v = self._x_velocity
+        cost = self._ctrl_cost * float(ctrl.dot(ctrl))
+        reward = min(v, self._max_velocity) + self._alive_bonus - cost
+        return reward, not self.healthy()
+
+
+class WalkerVelocity(LocomotionVelocity):
+    task_name = "walker_velocity"
+
+    def __init__(self, max_episode_steps: int = 200):
+        super().__init__(WALKER, z_range=(0.8, 2.0), max_pitch=1.0, state_bound=None,
+                         max_episode_steps=max_episode_steps)
+
+
+class HopperVelocity(LocomotionVelocity):
+    task_name = "hopper_velocity"
+
+    def __init__(self, max_episode_steps: int = 200):
+        super().__init__(HOPPER, z_range=(HOPPER_MIN_Z, math.inf), max_pitch=0.2,
+                         state_bound=100.0, max_episode_steps=max_episode_steps)

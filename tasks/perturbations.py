@@ -1,0 +1,443 @@
+"""Test-time perturbations: one hook object each, attachable to any task it fits.
+
+A perturbation is built against a task before the environment exists (so that its props are part
+of the one compiled model), then ``install(env)`` adds its extra hooks to the environment
+(``env.add_extra_hook``). Tasks never know which perturbation is on. Both environment backends
+run the same hooks (tasks/environment.py).
+
+- ``ObstaclePerturbation``: a static box prop, 2 cm thick (x), 80 cm wide (y), protruding h above
+  the floor. One tall box is compiled for every level; its height is set at run time by moving it
+  (``BoxObstacle.after_compile`` / ``initialize_episode``), h = 0 puts its top below the floor.
+- ``ForcePerturbation``: a generalised force on a named joint (``qfrc_applied``), written in
+  ``before_step`` during the window (``mode='pulse'``: steps 10..15; ``'sustained'``: 10..end).
+- ``MotorPerturbation``: zeroes the official code's actuators in ``data.ctrl`` (after the task has
+  written the action) during steps 10..10+L.
+- ``WallPerturbation`` (nav2d): wall props across the start-goal line, three layouts.
+
+Windows use the task's 1-based control step index (tasks/base.py): ``is_active(step)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+from dm_control import composer, mjcf
+
+# --------------------------------------------------------------------------------------------
+# Level grids (the paper's; wall: the nav2d wall half-length)
+# --------------------------------------------------------------------------------------------
+
+
+def _grid(start, stop, step):
+    n = int(round((stop - start) / step)) + 1
+    return np.round(start + step * np.arange(n), 6)
+
+
+LEVELS = {
+    ("cheetah_goal", "obstacle"): _grid(0.0, 0.55, 0.05),
+    ("walker_velocity", "obstacle"): _grid(0.0, 0.575, 0.025),
+    ("hopper_velocity", "obstacle"): _grid(0.0, 0.575, 0.025),
+    ("cheetah_goal", "force"): _grid(100.0, 1900.0, 100.0),
+    ("walker_velocity", "force"): _grid(10.0, 190.0, 10.0),
+    ("hopper_velocity", "force"): _grid(10.0, 190.0, 10.0),
+    ("cheetah_goal", "motor"): _grid(10.0, 100.0, 10.0),
+    ("walker_velocity", "motor"): _grid(10.0, 100.0, 10.0),
+    ("hopper_velocity", "motor"): _grid(10.0, 100.0, 10.0),
+    ("nav2d", "wall"): _grid(0.0, 3.0, 0.25),
+}
+
+WINDOW_START = 10  # the official perturbations start at control step 10
+PULSE_END = 15  # the force pulse: steps 10..15 inclusive
+
+
+class Perturbation:
+    """Base hook object. Subclasses set ``name`` and implement what they need."""
+
+    name = ""
+    #: options accepted by tasks.load for this perturbation, with their defaults
+    OPTIONS: dict = {}
+
+    def __init__(self, task, level: float):
+        self._task = task
+        self._level = float(level)
+
+    @property
+    def level(self) -> float:
+        return self._level
+
+    @property
+    def task(self):
+        return self._task
+
+    def install(self, env) -> None:
+        """Adds this perturbation's extra hooks to ``env`` (compiled once, never recompiled)."""
+        del env
+
+    def is_active(self, step: int) -> bool:
+        raise NotImplementedError
+
+    def window(self) -> tuple[int, float]:
+        """(first, last) control step indices, inclusive; last may be inf."""
+        return (1, math.inf)
+
+    def describe(self) -> dict:
+        first, last = self.window()
+        return {
+            "name": self.name,
+            "level": self._level,
+            "task": self._task.task_name,
+            "window": [first, None if math.isinf(last) else last],
+        }
+
+    def __repr__(self):
+        return f"{type(self).__name__}(level={self._level})"
+
+
+# --------------------------------------------------------------------------------------------
+# Obstacle
+# --------------------------------------------------------------------------------------------
+
+#: wall centre x (world) per task: the official positions
+OBSTACLE_X = {"cheetah_goal": 0.001, "walker_velocity": 2.5, "hopper_velocity": 2.5}
+OBSTACLE_HALF_SIZE = (0.01, 0.4)  # 2 cm thick along x, 80 cm wide
+OBSTACLE_TALL = 1.0  # the compiled box is 1 m tall; its top is moved to h
+OBSTACLE_BELOW = 0.01  # h = 0: the top sits this far below the floor (flush still touches)
+
+
+class BoxObstacle(composer.Entity):
+    """A static box (no joint) whose top is moved to ``height`` without recompiling."""
+
+    def _build(self, x: float, height: float, name: str = "obstacle"):
+        self._mjcf_root = mjcf.RootElement(model=name)
+        self._x = float(x)
+        self._height = float(height)
+        hx, hy = OBSTACLE_HALF_SIZE
+        self._geom = self._mjcf_root.worldbody.add(
+            "geom", name="box", type="box", size=(hx, hy, OBSTACLE_TALL / 2),
+            pos=self.geom_pos(height), contype=1, conaffinity=1, condim=3,
+            rgba=(0.6, 0.3, 0.3, 1))
+        self._geom_id = None
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    @property
+    def geom(self):
+        return self._geom
+
+    @property
+    def height(self) -> float:
+        return self._height
+
+    def geom_pos(self, height: float) -> tuple[float, float, float]:
+        half = OBSTACLE_TALL / 2
+        z = height - half if height > 0 else -half - OBSTACLE_BELOW
+        return (self._x, 0.0, z)
+
+    def set_height(self, physics, height: float) -> None:
+        """Moves the compiled box so that its top is at ``height`` (h <= 0: below the floor)."""
+        self._height = float(height)
+        physics.model.geom_pos[self._geom_id] = self.geom_pos(self._height)
+
+    def after_compile(self, physics, random_state):
+        del random_state
+        self._geom_id = int(physics.bind(self._geom).element_id)
+        self.set_height(physics, self._height)
+
+    def initialize_episode(self, physics, random_state):
+        del random_state
+        self.set_height(physics, self._height)
+
+
+class ObstaclePerturbation(Perturbation):
+    name = "obstacle"
+
+    def __init__(self, task, level: float):
+        super().__init__(task, level)
+        self._x = OBSTACLE_X[task.task_name]
+        self._prop = BoxObstacle(x=self._x, height=self._level)
+        task.arena.attach(self._prop)
+
+    @property
+    def prop(self) -> BoxObstacle:
+        return self._prop
+
+    def is_active(self, step: int) -> bool:
+        del step
+        return self._level > 0
+
+    def describe(self) -> dict:
+        d = super().describe()
+        hx, hy = OBSTACLE_HALF_SIZE
+        d.update(
+            height=self._level,
+            prop_position=list(self._prop.geom_pos(self._level)),
+            prop_half_size=[hx, hy, OBSTACLE_TALL / 2],
+            prop_top_z=self._level if self._level > 0 else -OBSTACLE_BELOW,
+        )
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# Force
+# --------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class ForceCalibration:
+    """level (the paper's force magnitude) -> generalised force sign * scale * level on joint."""
+
+    joint: str  # the dm joint that matches the official code's dof 4
+    sign: float
+    scale: float
+    official_joint: str
+
+
+#: measured with ``python -m tasks.calibration`` (table and method: docs/tasks.md)
+FORCE_CALIBRATION = {
+    "cheetah_goal": ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
+    "walker_velocity": ForceCalibration("right_knee", -1.0, 0.6, "leg_joint (dof 4)"),
+    "hopper_velocity": ForceCalibration("knee", 1.0, 0.2, "leg_joint (dof 4)"),
+}
+
+FORCE_MODES = ("pulse", "sustained")
+
+
+class ForcePerturbation(Perturbation):
+    name = "force"
+    OPTIONS = {"mode": "pulse", "scale": None}
+
+    def __init__(self, task, level: float, mode: str = "pulse", scale: float | None = None):
+        super().__init__(task, level)
+        if mode not in FORCE_MODES:
+            raise ValueError(f"force mode must be one of {FORCE_MODES}; got {mode!r}")
+        self._mode = mode
+        cal = FORCE_CALIBRATION[task.task_name]
+        self._calibration = cal
+        self._scale = cal.scale if scale is None else float(scale)
+        self._force = cal.sign * self._scale * self._level
+        self._joint = task.robot.joint(cal.joint)
+        self._dof = None
+        self._qfrc = None
+        self._last = PULSE_END if mode == "pulse" else math.inf
+
+    @property
+    def mode(self) -> str:
+        return self._mode
+
+    @property
+    def force(self) -> float:
+        """The generalised force applied on the joint inside the window (N m)."""
+        return self._force
+
+    @property
+    def joint_name(self) -> str:
+        return self._joint.full_identifier
+
+    def install(self, env) -> None:
+        env.add_extra_hook("after_compile", self.after_compile)
+        env.add_extra_hook("initialize_episode", self.initialize_episode)
+        env.add_extra_hook("before_step", self.before_step)
+        self.after_compile(env.physics, env.random_state)
+
+    def after_compile(self, physics, random_state):
+        del random_state
+        self._dof = int(physics.bind(self._joint).dofadr)
+        self._qfrc = physics.data.ptr.qfrc_applied
+
+    def initialize_episode(self, physics, random_state):
+        del physics, random_state
+        self._qfrc[self._dof] = 0.0  # (mj_resetData clears it already; explicit for clarity)
+
+    def before_step(self, physics, action, random_state):
+        del physics, action, random_state
+        step = self._task.step_count
+        self._qfrc[self._dof] = self._force if WINDOW_START <= step <= self._last else 0.0
+
+    def window(self):
+        return (WINDOW_START, self._last)
+
+    def is_active(self, step: int) -> bool:
+        return WINDOW_START <= step <= self._last
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(mode=self._mode, joint=self.joint_name, dof=self._dof, force=self._force,
+                 sign=self._calibration.sign, scale=self._scale,
+                 official_joint=self._calibration.official_joint)
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# Motor failure
+# --------------------------------------------------------------------------------------------
+
+#: the official code's zeroed actuators, by dm actuator name
+MOTOR_FAILURE_ACTUATORS = {
+    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5]
+    "walker_velocity": ("right_hip", "right_knee"),  # [0, 1]
+    "hopper_velocity": ("hip", "knee"),  # official thigh, knee = dm [1, 2] (dm has a waist)
+}
+
+
+class MotorPerturbation(Perturbation):
+    name = "motor"
+
+    def __init__(self, task, level: float):
+        super().__init__(task, level)
+        names = MOTOR_FAILURE_ACTUATORS[task.task_name]
+        self._names = names
+        self._index = np.asarray([task.robot.actuator_index(n) for n in names], np.intp)
+        self._last = WINDOW_START + int(round(self._level))
+        self._ctrl = None
+
+    @property
+    def actuator_indices(self) -> np.ndarray:
+        return self._index.copy()
+
+    def install(self, env) -> None:
+        env.add_extra_hook("after_compile", self.after_compile)
+        env.add_extra_hook("before_step", self.before_step)
+        self.after_compile(env.physics, env.random_state)
+
+    def after_compile(self, physics, random_state):
+        del random_state
+        self._ctrl = physics.data.ptr.ctrl
+
+    def before_step(self, physics, action, random_state):
+        # Runs after task.before_step wrote the action into data.ctrl.
+        del physics, action, random_state
+        step = self._task.step_count
+        if WINDOW_START <= step <= self._last:
+            self._ctrl[self._index] = 0.0
+
+    def window(self):
+        return (WINDOW_START, self._last)
+
+    def is_active(self, step: int) -> bool:
+        return WINDOW_START <= step <= self._last
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(actuators=list(self._names), actuator_indices=self._index.tolist(),
+                 duration=int(round(self._level)))
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# nav2d walls
+# --------------------------------------------------------------------------------------------
+
+WALL_LAYOUTS = ("center", "offset", "u")
+WALL_HALF_THICKNESS = 0.02
+WALL_HALF_HEIGHT = 0.5
+
+
+def wall_segments(layout: str, half_length: float, start, goal) -> list[tuple[float, ...]]:
+    """Wall centre lines ``(x0, y0, x1, y1)`` of a layout (see docs/tasks.md).
+
+    ``u`` is the path direction start->goal, ``w`` the perpendicular (rotated -90 deg), ``m`` the
+    midpoint of the path, ``L`` the level (half-length):
+
+    - ``center``: one wall through ``m`` along ``w``, from ``-L`` to ``L``;
+    - ``offset``: the same wall shifted by ``L/2`` along ``+w``: it still cuts the path, but the
+      way round its ``-w`` end is shorter than round its ``+w`` end;
+    - ``u``: a cup across the path, opening towards the start: the ``center`` wall plus two arms
+      parallel to the path at ``w = +-L``, reaching back ``L/2`` towards the start (a trap for a
+      greedy, straight-line controller).
+    """
+    if layout not in WALL_LAYOUTS:
+        raise ValueError(f"wall layout must be one of {WALL_LAYOUTS}; got {layout!r}")
+    L = float(half_length)
+    if L <= 0:
+        return []
+    s = np.asarray(start, np.float64)
+    g = np.asarray(goal, np.float64)
+    u = (g - s) / np.linalg.norm(g - s)
+    w = np.array([u[1], -u[0]])
+    m = (s + g) / 2
+    segs = []
+    if layout == "offset":
+        c = m + 0.5 * L * w
+        segs.append((c - L * w, c + L * w))
+    else:
+        segs.append((m - L * w, m + L * w))
+    if layout == "u":
+        for side in (-1.0, 1.0):
+            a = m + side * L * w
+            segs.append((a, a - 0.5 * L * u))
+    return [tuple(float(v) for v in (*p0, *p1)) for p0, p1 in segs]
+
+
+class Walls(composer.Entity):
+    """Static wall boxes (contype 2: they collide with the point only, frictionless)."""
+
+    def _build(self, segments, solimp, solref, name: str = "walls"):
+        self._mjcf_root = mjcf.RootElement(model=name)
+        self._geoms = []
+        for i, (x0, y0, x1, y1) in enumerate(segments):
+            dx, dy = x1 - x0, y1 - y0
+            half = 0.5 * math.hypot(dx, dy)
+            yaw = math.atan2(dy, dx)
+            quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+            self._geoms.append(self._mjcf_root.worldbody.add(
+                "geom", name=f"wall{i}", type="box",
+                size=(half + WALL_HALF_THICKNESS, WALL_HALF_THICKNESS, WALL_HALF_HEIGHT),
+                pos=((x0 + x1) / 2, (y0 + y1) / 2, WALL_HALF_HEIGHT), quat=quat,
+                contype=2, conaffinity=2, condim=1, solimp=solimp, solref=solref,
+                rgba=(0.5, 0.5, 0.5, 1)))
+
+    @property
+    def mjcf_model(self):
+        return self._mjcf_root
+
+    @property
+    def geoms(self):
+        return tuple(self._geoms)
+
+
+class WallPerturbation(Perturbation):
+    name = "wall"
+    OPTIONS = {"layout": "center"}
+
+    def __init__(self, task, level: float, layout: str = "center"):
+        super().__init__(task, level)
+        self._layout = layout
+        self._segments = wall_segments(layout, self._level, task.start, task.goal)
+        robot = task.robot
+        self._prop = Walls(self._segments, solimp=robot.SOLIMP, solref=robot.contact_solref)
+        task.arena.attach(self._prop)
+
+    @property
+    def layout(self) -> str:
+        return self._layout
+
+    @property
+    def segments(self):
+        return list(self._segments)
+
+    @property
+    def prop(self) -> Walls:
+        return self._prop
+
+    def is_active(self, step: int) -> bool:
+        del step
+        return bool(self._segments)
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(layout=self._layout, half_length=self._level,
+                 segments=[list(s) for s in self._segments],
+                 half_thickness=WALL_HALF_THICKNESS, point_radius=self._task.robot.radius)
+        return d
+
+
+PERTURBATION_CLASSES = {
+    "obstacle": ObstaclePerturbation,
+    "force": ForcePerturbation,
+    "motor": MotorPerturbation,
+    "wall": WallPerturbation,
+}

@@ -1,0 +1,122 @@
+"""``tasks.load``: the registry of tasks, perturbations, level grids and options."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from tasks import environment, perturbations
+from tasks.locomotion import CheetahGoal, HopperVelocity, WalkerVelocity
+from tasks.navigation import Nav2D
+
+TASKS = ("nav2d", "cheetah_goal", "walker_velocity", "hopper_velocity")
+
+_TASK_CLASSES = {
+    "nav2d": Nav2D,
+    "cheetah_goal": CheetahGoal,
+    "walker_velocity": WalkerVelocity,
+    "hopper_velocity": HopperVelocity,
+}
+
+PERTURBATIONS = {
+    "nav2d": ("wall",),
+    "cheetah_goal": ("obstacle", "force", "motor"),
+    "walker_velocity": ("obstacle", "force", "motor"),
+    "hopper_velocity": ("obstacle", "force", "motor"),
+}
+
+BACKENDS = ("fast", "composer")
+_ENV_CLASSES = {"fast": environment.FastEnvironment, "composer": environment.ComposerEnvironment}
+
+#: options every task accepts, with defaults
+COMMON_OPTIONS = {"backend": "fast"}
+
+
+def _check_name(name):
+    if name not in TASKS:
+        raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
+
+
+def _check_perturbation(name, perturbation):
+    valid = PERTURBATIONS[name]
+    if perturbation not in valid:
+        raise ValueError(
+            f"unknown perturbation {perturbation!r} for task {name!r}; valid perturbations: "
+            f"{', '.join(valid)} (or None)")
+
+
+def levels(name: str, perturbation: str) -> np.ndarray:
+    """The paper's level grid for (task, perturbation); see docs/tasks.md."""
+    _check_name(name)
+    _check_perturbation(name, perturbation)
+    return perturbations.LEVELS[(name, perturbation)].copy()
+
+
+def options(name: str, perturbation: str | None = None) -> dict:
+    """The keyword options ``load`` accepts for (task, perturbation), with their defaults."""
+    _check_name(name)
+    opts = dict(COMMON_OPTIONS)
+    if perturbation is not None:
+        _check_perturbation(name, perturbation)
+        opts.update(perturbations.PERTURBATION_CLASSES[perturbation].OPTIONS)
+    return opts
+
+
+def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
+         seed: int | np.random.RandomState | None = None, **options_):
+    """Builds a task's environment, optionally with one perturbation at ``level``.
+
+    Args:
+      name: one of ``TASKS``.
+      perturbation: ``None`` or one of ``PERTURBATIONS[name]``.
+      level: the perturbation's level, inside the range of ``levels(name, perturbation)``
+        (values between grid points are allowed); must be 0 without a perturbation.
+      seed: seed (or RandomState) of the environment's random number generator (initial
+        states). ``None``: seeded from the OS.
+      **options_: ``backend`` (``'fast'``, default, or ``'composer'``); force: ``mode``
+        (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end) and ``scale``
+        (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,
+        ``'u'``). ``options(name, perturbation)`` lists them.
+
+    Returns:
+      A ``dm_env.Environment`` with the extras of docs/interfaces.md.
+
+    Raises:
+      ValueError: unknown name, perturbation or option, a level outside the grid's range, a bad
+        option value. The message names the valid choices.
+    """
+    _check_name(name)
+    if perturbation is not None:
+        _check_perturbation(name, perturbation)
+    valid = options(name, perturbation)
+    unknown = sorted(set(options_) - set(valid))
+    if unknown:
+        raise ValueError(
+            f"unknown option(s) {', '.join(unknown)} for task {name!r} with perturbation "
+            f"{perturbation!r}; valid options: {', '.join(sorted(valid))}")
+    opts = {**valid, **options_}
+    backend = opts.pop("backend")
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
+    try:
+        level = float(level)
+    except (TypeError, ValueError):
+        raise ValueError(f"level must be a number; got {level!r}") from None
+    if perturbation is None:
+        if level != 0.0:
+            raise ValueError(
+                f"level={level} given without a perturbation; choose one of "
+                f"{', '.join(PERTURBATIONS[name])}")
+    else:
+        grid = perturbations.LEVELS[(name, perturbation)]
+        lo, hi = float(grid[0]), float(grid[-1])
+        if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
+            raise ValueError(
+                f"level {level} is outside the range [{lo:g}, {hi:g}] of {name}/{perturbation}"
+                f"; grid: {grid.tolist()}")
+    task = _TASK_CLASSES[name]()
+    hook = None
+    if perturbation is not None:
+        hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)
+    return _ENV_CLASSES[backend](task, task_name=name, perturbation=hook, random_state=seed)
