@@ -1,0 +1,170 @@
+"""DiversityConfig: every hyper-parameter of the diversity agent family, and the method presets.
+
+Defaults are the paper's continuous-control values (appendix Table 3); ``PAPER_NAV2D`` holds the
+2D-navigation overrides (Table 2). A method (``METHODS``) is a preset of four fields:
+
+| method    | K | task_weight | alpha | gate | reward used by SAC                   |
+|-----------|---|-------------|-------|------|--------------------------------------|
+| sac       | 1 | 1           | 0     | off  | r                                    |
+| sac_k     | 5 | 1           | 0     | off  | r  (discriminator trained, unused)   |
+| diayn     | 5 | 0           | 1     | off  | log q(z|s') - log p(z)               |
+| sac_diayn | 5 | 1           | 0.5   | off  | r + 0.5 (log q(z|s') - log p(z))     |
+| smerl     | 5 | 1           | 10    | on   | r + 1[R >= thr] 10 (log q - log p)   |
+
+(R: the transition's episode's own final task return; thr = r_sac - eps_fraction |r_sac|.)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
+import torch
+
+METHODS = ("sac", "sac_k", "diayn", "sac_diayn", "smerl")
+
+_PRESETS: dict[str, dict[str, Any]] = {
+    "sac": dict(num_latents=1, task_weight=1.0, alpha=0.0, gate=False),
+    "sac_k": dict(num_latents=5, task_weight=1.0, alpha=0.0, gate=False),
+    "diayn": dict(num_latents=5, task_weight=0.0, alpha=1.0, gate=False),
+    "sac_diayn": dict(num_latents=5, task_weight=1.0, alpha=0.5, gate=False),
+    "smerl": dict(num_latents=5, task_weight=1.0, alpha=10.0, gate=True),
+}
+
+# Paper appendix Table 2 (2D navigation); episodes are 100 steps long.
+PAPER_NAV2D = dict(hidden_sizes=(32, 32), batch_size=128, tau=0.01, eps_fraction=0.05,
+                   max_episode_steps=100)
+
+
+@dataclasses.dataclass
+class DiversityConfig:
+    """Hyper-parameters of ``agents.DiversityAgent`` (see docs/agents.md)."""
+
+    method: str = "smerl"
+    # --- latents and reward -----------------------------------------------------------------
+    num_latents: int = 5            # K; z ~ U{0..K-1} at each episode start, kept for the episode
+    task_weight: float = 1.0        # weight of the environment (task) reward
+    alpha: float = 10.0             # weight of the intrinsic reward log q(z|s') - log p(z)
+    gate: bool = True               # intrinsic reward only for episodes with return >= threshold
+    threshold: float | None = None  # absolute threshold; if None: r_sac - eps_fraction*|r_sac|
+    r_sac: float | None = None      # return of a trained SAC agent on the training task
+    eps_fraction: float = 0.1       # epsilon = eps_fraction * |r_sac|
+    # --- SAC --------------------------------------------------------------------------------
+    hidden_sizes: tuple[int, ...] = (256, 256)
+    discriminator_hidden_sizes: tuple[int, ...] | None = None  # None: same as hidden_sizes
+    batch_size: int = 256
+    learning_rate: float = 3e-4     # Adam, for policy, critics, temperature and discriminator
+    gamma: float = 0.99
+    tau: float = 0.005              # Polyak rate of the target critics, every gradient step
+    init_temperature: float = 1.0
+    target_entropy: float | None = None  # None: -|A|
+    log_std_min: float = -20.0
+    log_std_max: float = 2.0
+    updates_per_step: int = 1       # gradient steps per environment step
+    learning_starts: int = 1000     # completed-episode transitions stored before updates begin
+    # --- replay -----------------------------------------------------------------------------
+    max_episode_steps: int = 1000   # the environment's episode length (sizes the buffer)
+    buffer_episodes: int = 1000     # capacity = buffer_episodes * max_episode_steps ...
+    buffer_size: int | None = None  # ... unless given here, in transitions
+    # --- observations -----------------------------------------------------------------------
+    observation_keys: tuple[str, ...] | None = None    # policy/critic input; None: all, spec order
+    discriminator_keys: tuple[str, ...] | None = None  # discriminator input; None: policy's keys
+    # --- compute ----------------------------------------------------------------------------
+    device: str = "auto"            # "auto" (cuda if available, else cpu), "cpu", "cuda", "cuda:1"
+    bf16: bool = False              # bf16 autocast for the update's forward passes (opt-in)
+    num_threads: int = 1            # torch.set_num_threads on CPU; 0 leaves torch's default
+
+    def __post_init__(self) -> None:
+        for name in ("hidden_sizes", "discriminator_hidden_sizes", "observation_keys",
+                     "discriminator_keys"):
+            value = getattr(self, name)
+            if value is not None:
+                if isinstance(value, str):
+                    value = (value,)
+                setattr(self, name, tuple(value))
+        if self.method not in METHODS:
+            raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
+        checks = {
+            "num_latents": self.num_latents >= 1,
+            "batch_size": self.batch_size >= 1,
+            "learning_rate": self.learning_rate > 0,
+            "gamma": 0.0 <= self.gamma <= 1.0,
+            "tau": 0.0 < self.tau <= 1.0,
+            "eps_fraction": self.eps_fraction >= 0,
+            "alpha": self.alpha >= 0,
+            "task_weight": self.task_weight >= 0,
+            "updates_per_step": self.updates_per_step >= 1,
+            "learning_starts": self.learning_starts >= 0,
+            "max_episode_steps": self.max_episode_steps >= 1,
+            "buffer_episodes": self.buffer_episodes >= 1,
+            "buffer_size": self.buffer_size is None or self.buffer_size >= 1,
+            "init_temperature": self.init_temperature > 0,
+            "num_threads": self.num_threads >= 0,
+            "hidden_sizes": all(int(h) >= 1 for h in self.hidden_sizes),
+            "log_std_min": self.log_std_min < self.log_std_max,
+        }
+        bad = [name for name, ok in checks.items() if not ok]
+        if bad:
+            raise ValueError("invalid DiversityConfig values: "
+                             + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+        if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
+            raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
+
+    # ----------------------------------------------------------------------------- derived
+    @property
+    def diversity(self) -> bool:
+        """Whether the intrinsic reward enters the SAC reward at all."""
+        return self.alpha > 0 and self.num_latents > 1
+
+    def gate_threshold(self) -> float | None:
+        """The return threshold of the gate, or None when the gate is off."""
+        if not self.gate:
+            return None
+        if self.threshold is not None:
+            return float(self.threshold)
+        if self.r_sac is None:
+            raise ValueError("the gated method needs DiversityConfig.r_sac (the return of a "
+                             "trained SAC agent) or an absolute DiversityConfig.threshold")
+        return float(self.r_sac) - self.eps_fraction * abs(float(self.r_sac))
+
+    def buffer_capacity(self) -> int:
+        if self.buffer_size is not None:
+            return int(self.buffer_size)
+        return int(self.buffer_episodes) * int(self.max_episode_steps)
+
+    def resolved_device(self) -> torch.device:
+        if self.device == "auto":
+            return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return torch.device(self.device)
+
+    # ----------------------------------------------------------------------------- (de)serialise
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (tuples become lists)."""
+        return {k: list(v) if isinstance(v, tuple) else v
+                for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, values: Mapping[str, Any]) -> DiversityConfig:
+        _check_fields(values)
+        return cls(**dict(values))
+
+
+def _check_fields(values: Mapping[str, Any]) -> None:
+    valid = [f.name for f in dataclasses.fields(DiversityConfig)]
+    unknown = [k for k in values if k not in valid]
+    if unknown:
+        raise ValueError(f"unknown DiversityConfig field(s) {', '.join(map(repr, unknown))}; "
+                         f"valid fields: {', '.join(valid)}")
+
+
+def method_config(method: str, **overrides: Any) -> DiversityConfig:
+    """The preset of ``method`` (K, task weight, alpha, gate) with ``overrides`` applied."""
+    if method not in _PRESETS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    _check_fields(overrides)
+    if "method" in overrides and overrides["method"] != method:
+        raise ValueError(f"method_config({method!r}) cannot override method to "
+                         f"{overrides['method']!r}")
+    values = {**_PRESETS[method], **overrides, "method": method}
+    return DiversityConfig(**values)

@@ -1,0 +1,505 @@
+"""DiversityAgent: one latent-conditioned SAC agent serving SAC, SAC-K, DIAYN, SAC+DIAYN and SMERL.
+
+The whole learning update is ``DiversityAgent.sgd_step`` (read it top to bottom):
+
+1. reward  = task_weight * r  +  gate * alpha * (log q(z|s') - log p(z))
+             (intrinsic part from the *current* discriminator; gate = 1[episode return >= threshold]
+             for SMERL, always 1 for DIAYN / SAC+DIAYN, no intrinsic part for SAC / SAC-K);
+2. discriminator: one Adam step on the cross-entropy of q(z|s_t);
+3. twin critics: one Adam step on the soft TD(0) error against the target critics;
+4. policy: one Adam step on  E[T log pi(a|s,z) - min Q(s,z,a)],  a ~ pi reparameterised;
+5. temperature T: one Adam step towards the target entropy -|A|;
+6. target critics: Polyak averaging with rate tau.
+
+Speed (see docs/agents.md): the twin critics are one ``EnsembleMLP`` (a batched matmul per layer),
+the actor loss evaluates the critics with detached weights (no critic weight gradients), all
+optimisers are fused Adam, the replay buffer is preallocated and sampled with one ``randint``.
+A plain reference implementation of the same update lives in tests/test_agents_reference.py.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import dm_env
+import numpy as np
+import torch
+import torch.nn.functional as F
+from dm_env import specs
+
+from agents.config import DiversityConfig
+from smerl_dmc.checkpoint import CheckpointError
+from smerl_dmc.networks import Discriminator, EnsembleMLP, TanhGaussianPolicy
+from smerl_dmc.replay import Batch, ReplayBuffer
+
+# Entries of the statistics vector returned by ``sgd_step`` (and keys of ``update()``'s dict).
+STAT_KEYS = ("critic_loss", "actor_loss", "temperature_loss", "temperature", "entropy",
+             "discriminator_loss", "discriminator_accuracy", "q_mean", "reward_mean",
+             "intrinsic_mean", "gate_fraction")
+
+# Config fields that fix the shapes of the networks and the buffer: a checkpoint must agree.
+_STRUCTURAL = ("num_latents", "hidden_sizes", "discriminator_hidden_sizes", "observation_keys",
+               "discriminator_keys")
+
+
+def _obs_layout(observation_spec, policy_keys, discriminator_keys):
+    """Key order of the flattened observation and the discriminator's column indices."""
+    if isinstance(observation_spec, Mapping):
+        spec_map = dict(observation_spec)
+    else:
+        spec_map = {"observation": observation_spec}
+    available = list(spec_map)
+    policy_keys = tuple(available) if policy_keys is None else tuple(policy_keys)
+    discriminator_keys = policy_keys if discriminator_keys is None else tuple(discriminator_keys)
+    for key in (*policy_keys, *discriminator_keys):
+        if key not in spec_map:
+            raise ValueError(f"unknown observation key {key!r}; the environment's observation "
+                             f"keys are: {', '.join(available)}")
+    keys = list(policy_keys) + [k for k in discriminator_keys if k not in policy_keys]
+    sizes = {k: int(np.prod(spec_map[k].shape, dtype=np.int64)) for k in keys}
+    offsets, start = {}, 0
+    for k in keys:
+        offsets[k] = start
+        start += sizes[k]
+    policy_dim = sum(sizes[k] for k in policy_keys)
+    disc_cols = np.concatenate([np.arange(offsets[k], offsets[k] + sizes[k])
+                                for k in discriminator_keys]).astype(np.int64)
+    return keys, sizes, start, policy_dim, disc_cols, isinstance(observation_spec, Mapping)
+
+
+class LatentPolicy:
+    """An actor pinned to one latent (Acme convention; ``observe*`` and ``update`` are no-ops)."""
+
+    def __init__(self, agent: DiversityAgent, latent: int, deterministic: bool):
+        if not 0 <= int(latent) < agent.num_latents:
+            raise ValueError(f"latent must be in [0, {agent.num_latents}), got {latent}")
+        self._agent = agent
+        self.latent = int(latent)
+        self.deterministic = bool(deterministic)
+        self._latents = np.array([self.latent], dtype=np.int64)
+
+    def observe_first(self, timestep: dm_env.TimeStep) -> None:
+        pass
+
+    def observe(self, action: np.ndarray, next_timestep: dm_env.TimeStep) -> None:
+        pass
+
+    def update(self, wait: bool = False) -> None:
+        return None
+
+    def select_action(self, observation) -> np.ndarray:
+        flat = self._agent.flatten(observation)[None]
+        return self._agent.act(flat, self._latents, deterministic=self.deterministic)[0]
+
+
+class DiversityAgent:
+    """Latent-conditioned SAC with a discriminator q(z|s) and a per-trajectory reward gate."""
+
+    def __init__(self, observation_spec, action_spec: specs.BoundedArray,
+                 config: DiversityConfig, seed: int):
+        if not isinstance(config, DiversityConfig):
+            raise TypeError(f"config must be a DiversityConfig, got {type(config).__name__}")
+        if not isinstance(action_spec, specs.BoundedArray):
+            raise ValueError("DiversityAgent needs a dm_env BoundedArray action spec")
+        cfg = self.config = config
+        self.seed = int(seed)
+        self.device = cfg.resolved_device()
+        if cfg.num_threads and self.device.type == "cpu":
+            torch.set_num_threads(cfg.num_threads)
+        self._threshold = cfg.gate_threshold()  # raises for a gate without r_sac/threshold
+
+        # ---- observation / action layout --------------------------------------------------
+        (self._keys, self._key_sizes, self.observation_size, self._policy_dim, disc_cols,
+         self._dict_obs) = _obs_layout(observation_spec, cfg.observation_keys,
+                                       cfg.discriminator_keys)
+        self._disc_all = (len(disc_cols) == self.observation_size
+                          and np.array_equal(disc_cols, np.arange(self.observation_size)))
+        self._disc_cols = torch.as_tensor(disc_cols, device=self.device)
+        self._action_spec = action_spec
+        self.action_size = int(np.prod(action_spec.shape, dtype=np.int64))
+        low = np.broadcast_to(action_spec.minimum, action_spec.shape).astype(np.float64).ravel()
+        high = np.broadcast_to(action_spec.maximum, action_spec.shape).astype(np.float64).ravel()
+        if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high)) and np.all(high > low)):
+            raise ValueError("the action spec must have finite bounds with maximum > minimum")
+        self._action_scale = (high - low) / 2.0
+        self._action_offset = (high + low) / 2.0
+        k, d, a = cfg.num_latents, self._policy_dim, self.action_size
+        self._log_k = math.log(k)
+        self._target_entropy = (-float(a) if cfg.target_entropy is None
+                                else float(cfg.target_entropy))
+
+        # ---- networks (initialised from the seed, on the CPU, then moved) -----------------
+        disc_hidden = cfg.discriminator_hidden_sizes or cfg.hidden_sizes
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(self.seed)
+            self.policy_net = TanhGaussianPolicy(d + k, a, cfg.hidden_sizes,
+                                                 cfg.log_std_min, cfg.log_std_max)
+            self.critic = EnsembleMLP(2, d + k + a, cfg.hidden_sizes, 1)
+            self.discriminator = Discriminator(len(disc_cols), k, disc_hidden)
+        self.policy_net.to(self.device)
+        self.critic.to(self.device)
+        self.discriminator.to(self.device)
+        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
+        self.log_temperature = torch.tensor(math.log(cfg.init_temperature), device=self.device,
+                                            requires_grad=True)
+        # One fused Adam over every trained tensor (all share lr 3e-4; Adam is per-element, so
+        # this is the same as one optimiser per network, minus the per-call overhead).
+        self.optimizer = torch.optim.Adam(
+            [*self.policy_net.parameters(), *self.critic.parameters(),
+             *self.discriminator.parameters(), self.log_temperature],
+            lr=cfg.learning_rate, fused=True)
+        self._critic_params = list(self.critic.parameters())
+        self._target_params = list(self.target_critic.parameters())
+        self._eye = torch.eye(k, device=self.device)
+        self._train_discriminator = k > 1
+
+        # ---- randomness: every source seeded from `seed`, none global ----------------------
+        self._gen = torch.Generator(device=self.device)          # actions, minibatches, noise
+        self._gen.manual_seed(self.seed)
+        self._latent_gen = torch.Generator()                      # z at each episode start
+        self._latent_gen.manual_seed(self.seed + 1)
+        self._eval_gen = torch.Generator(device=self.device)     # stochastic act()
+        self._eval_gen.manual_seed(self.seed + 2)
+
+        # ---- replay and per-step scratch ----------------------------------------------------
+        self.buffer = ReplayBuffer(cfg.buffer_capacity(), self.observation_size, a,
+                                   device=self.device)
+        self._act_in = np.zeros((1, d + k), dtype=np.float32)    # [obs | onehot(z)] for acting
+        self._act_in_t = torch.from_numpy(self._act_in)
+        self._nan = torch.tensor(float("nan"), device=self.device)
+        self._zero = torch.zeros((), device=self.device)
+
+        # ---- counters and the running episode ------------------------------------------------
+        self.env_steps = 0
+        self.num_updates = 0
+        self.num_episodes = 0
+        self._latent = 0
+        self._obs: np.ndarray | None = None      # flattened current observation
+        self._obs_source = None                  # the observation object it came from
+        self._episode_length = 0
+        self.last_episode: dict[str, Any] | None = None
+
+    # =========================================================================== properties
+    @property
+    def num_latents(self) -> int:
+        return self.config.num_latents
+
+    @property
+    def latent(self) -> int:
+        """The running episode's latent."""
+        return self._latent
+
+    @property
+    def threshold(self) -> float | None:
+        """The gate's return threshold (None when the gate is off)."""
+        return self._threshold
+
+    # =========================================================================== observations
+    def flatten(self, observation) -> np.ndarray:
+        """Concatenate the used observation keys (policy keys first) into float32 ``[D]``."""
+        if not self._dict_obs:
+            return np.asarray(observation, dtype=np.float32).reshape(-1).copy()
+        out = np.empty(self.observation_size, dtype=np.float32)
+        start = 0
+        for key in self._keys:
+            size = self._key_sizes[key]
+            out[start:start + size] = np.asarray(observation[key]).reshape(-1)
+            start += size
+        return out
+
+    def _to_env_action(self, action: np.ndarray) -> np.ndarray:
+        out = action.astype(np.float64) * self._action_scale + self._action_offset
+        return out.reshape((-1, *self._action_spec.shape)).astype(self._action_spec.dtype)
+
+    def _to_policy_action(self, action) -> np.ndarray:
+        a = (np.asarray(action, dtype=np.float64).reshape(-1) - self._action_offset)
+        return np.clip(a / self._action_scale, -1.0, 1.0)
+
+    def _disc_input(self, obs: torch.Tensor) -> torch.Tensor:
+        return obs if self._disc_all else obs.index_select(-1, self._disc_cols)
+
+    def _autocast(self):
+        return torch.autocast(self.device.type, dtype=torch.bfloat16, enabled=self.config.bf16)
+
+    # =========================================================================== acting (Acme)
+    def observe_first(self, timestep: dm_env.TimeStep) -> None:
+        """Start an episode: draw z ~ U{0..K-1} and keep it until the episode ends."""
+        if self.buffer.running_length:  # the previous episode was cut short by the caller
+            self._finish_episode(terminated=False)
+        self._latent = int(torch.randint(self.num_latents, (1,), generator=self._latent_gen))
+        self._act_in[0, self._policy_dim:] = 0.0
+        self._act_in[0, self._policy_dim + self._latent] = 1.0
+        self._obs = self.flatten(timestep.observation)
+        self._obs_source = timestep.observation
+        self._episode_length = 0
+
+    def select_action(self, observation) -> np.ndarray:
+        """A stochastic action from pi(.|s, z) for the running episode's z."""
+        flat = self._obs if observation is self._obs_source else self.flatten(observation)
+        self._act_in[0, :self._policy_dim] = flat[:self._policy_dim]
+        with torch.inference_mode():
+            x = self._act_in_t.to(self.device, non_blocking=True)
+            mean, log_std = self.policy_net(x)
+            noise = torch.randn(mean.shape, generator=self._gen, device=self.device)
+            action = torch.tanh(mean + log_std.exp() * noise)
+        return self._to_env_action(action.cpu().numpy())[0]
+
+    def observe(self, action: np.ndarray, next_timestep: dm_env.TimeStep) -> None:
+        """Store (s, a, r, s', discount, z); at the episode's last step, close the episode."""
+        if self._obs is None:
+            raise RuntimeError("observe() before observe_first()")
+        next_obs = self.flatten(next_timestep.observation)
+        discount = 1.0 if next_timestep.discount is None else float(next_timestep.discount)
+        reward = 0.0 if next_timestep.reward is None else float(next_timestep.reward)
+        self.buffer.add(self._obs, self._to_policy_action(action), reward, discount, next_obs,
+                        self._latent)
+        self._obs, self._obs_source = next_obs, next_timestep.observation
+        self._episode_length += 1
+        self.env_steps += 1
+        if next_timestep.last():
+            self._finish_episode(terminated=discount == 0.0)
+
+    def _finish_episode(self, terminated: bool) -> None:
+        length = self.buffer.running_length
+        idx = self.buffer.running_indices()
+        task_return = self.buffer.end_episode()
+        summary: dict[str, Any] = {
+            "latent": self._latent, "episode_length": length, "task_return": task_return,
+            "terminated": bool(terminated), "gate_open": self.gate_open(task_return),
+            "intrinsic_return": float("nan"), "episode_discriminator_accuracy": float("nan"),
+        }
+        if self._train_discriminator and len(idx):
+            with torch.no_grad(), self._autocast():
+                rows = self.buffer.data[idx]
+                next_obs = rows[:, self.buffer._next_obs]
+                z = torch.full((len(idx),), self._latent, dtype=torch.int64, device=self.device)
+                logits = self.discriminator(self._disc_input(next_obs))
+                log_q = F.log_softmax(logits, -1)[:, self._latent]
+                stats = torch.stack([(log_q + self._log_k).sum(),
+                                     (logits.argmax(-1) == z).float().mean()]).tolist()
+            summary["intrinsic_return"], summary["episode_discriminator_accuracy"] = stats
+        self.num_episodes += 1
+        self.last_episode = summary
+
+    def gate_open(self, task_return: float) -> bool:
+        """Whether an episode with this task return gets the intrinsic reward."""
+        if not self.config.diversity:
+            return False
+        return self._threshold is None or task_return >= self._threshold
+
+    # =========================================================================== learning
+    def update(self, wait: bool = False) -> dict[str, float] | None:
+        """``updates_per_step`` gradient steps once ``learning_starts`` transitions are stored.
+
+        Returns the last step's statistics (``STAT_KEYS``) as floats, or None before learning.
+        """
+        if self.buffer.num_sampleable < max(self.config.learning_starts, 1):
+            return None
+        cfg = self.config
+        for _ in range(cfg.updates_per_step):
+            batch = self.buffer.sample(cfg.batch_size, self._gen)
+            noise = torch.randn((2, cfg.batch_size, self.action_size), generator=self._gen,
+                                device=self.device)
+            stats = self.sgd_step(batch, noise)
+            self.num_updates += 1
+        return dict(zip(STAT_KEYS, stats.tolist(), strict=True))
+
+    def training_reward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(reward, intrinsic, gate) ``[B]`` each, for a minibatch:
+
+        reward = task_weight * r + gate * intrinsic,  intrinsic = alpha (log q(z|s') - log p(z))
+
+        computed now with the current discriminator (never stored). gate is 1 for DIAYN and
+        SAC+DIAYN, 1[episode complete and its own final task return >= threshold] for SMERL;
+        SAC and SAC-K have no intrinsic part (intrinsic and gate are NaN there, for the stats).
+        """
+        cfg = self.config
+        reward = cfg.task_weight * batch.reward
+        if not cfg.diversity:
+            nan = self._nan.expand_as(reward)
+            return reward, nan, nan
+        with torch.no_grad(), self._autocast():
+            log_q_next = self.discriminator.log_prob(self._disc_input(batch.next_obs),
+                                                     batch.latent)
+        intrinsic = cfg.alpha * (log_q_next + self._log_k)
+        if self._threshold is None:  # DIAYN, SAC+DIAYN: always on
+            gate = torch.ones_like(intrinsic)
+        else:  # SMERL: the episode's own final task return against R_SAC - epsilon
+            gate = (batch.episode_complete
+                    & (batch.episode_return >= self._threshold)).to(intrinsic.dtype)
+        return reward + gate * intrinsic, intrinsic, gate
+
+    def sgd_step(self, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
+        """One SMERL gradient step on a minibatch; ``noise[0]`` / ``noise[1]`` reparameterise
+        the policy's actions at s / s'. Returns the statistics vector (``STAT_KEYS``).
+
+        All losses are computed from the same (pre-step) parameters and minimised by one
+        backward pass and one Adam step: the detaches below keep each loss's gradient on its
+        own parameters, so this equals four separate Adam steps taken simultaneously.
+        """
+        cfg = self.config
+        d = self._policy_dim
+        z = batch.latent
+        onehot = self._eye[z]
+        obs_z = torch.cat([batch.obs[:, :d], onehot], dim=1)            # policy input at s
+        next_obs_z = torch.cat([batch.next_obs[:, :d], onehot], dim=1)  # policy input at s'
+        temperature = self.log_temperature.detach().exp()
+
+        # 1. Reward: task part + gated intrinsic part (see training_reward).
+        reward, intrinsic, gate = self.training_reward(batch)
+
+        # 2. Discriminator: cross-entropy of q(z|s_t) on every stored transition (no gate).
+        disc_loss = disc_acc = self._zero
+        if self._train_discriminator:
+            with self._autocast():
+                logits = self.discriminator(self._disc_input(batch.obs))
+            disc_loss = F.cross_entropy(logits, z)
+            disc_acc = (logits.detach().argmax(-1) == z).float().mean()
+
+        # 3. Twin critics: soft TD(0) error against the target critics; truncation bootstraps
+        #    (discount 1), termination does not (discount 0).
+        with torch.no_grad(), self._autocast():
+            next_action, next_log_prob = self.policy_net.sample(next_obs_z, noise[1])
+            q_next = self.target_critic(torch.cat([next_obs_z, next_action], 1)).float()
+            soft_v_next = q_next.min(0).values.squeeze(-1) - temperature * next_log_prob
+            target = reward + cfg.gamma * batch.discount * soft_v_next
+        with self._autocast():
+            q = self.critic(torch.cat([obs_z, batch.action], 1)).float().squeeze(-1)  # [2, B]
+        critic_loss = (q - target).square().mean(1).sum()
+
+        # 4. Policy: reparameterised actions through the critics with detached weights (the
+        #    gradient reaches the policy only).
+        with self._autocast():
+            action, log_prob = self.policy_net.sample(obs_z, noise[0])
+            q_pi = self.critic(torch.cat([obs_z, action], 1), detach_params=True).float()
+        actor_loss = (temperature * log_prob - q_pi.min(0).values.squeeze(-1)).mean()
+
+        # 5. Temperature: keep the policy's entropy near the target -|A|.
+        log_prob = log_prob.detach()
+        temperature_loss = -(self.log_temperature * (log_prob + self._target_entropy)).mean()
+
+        # 6. One backward pass and one (fused) Adam step for all of them; then Polyak targets.
+        self.optimizer.zero_grad(set_to_none=True)
+        (disc_loss + critic_loss + actor_loss + temperature_loss).backward()
+        self.optimizer.step()
+        with torch.no_grad():
+            torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
+
+        if not self._train_discriminator:
+            disc_loss = disc_acc = self._nan
+        return torch.stack([
+            critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(), temperature,
+            -log_prob.mean(), disc_loss.detach(), disc_acc, q.detach().mean(),
+            reward.mean(), intrinsic.mean(), gate.mean()]).float()
+
+    # =========================================================================== evaluation
+    def policy(self, latent: int, deterministic: bool = True) -> LatentPolicy:
+        """An actor pinned to ``latent`` (mean action tanh(mu) when deterministic)."""
+        return LatentPolicy(self, latent, deterministic)
+
+    def _latent_input(self, observations, latents) -> tuple[torch.Tensor, torch.Tensor]:
+        obs = torch.as_tensor(np.asarray(observations, dtype=np.float32), device=self.device)
+        if obs.dim() != 2 or obs.shape[1] != self.observation_size:
+            raise ValueError(f"observations must be [N, {self.observation_size}] (flatten()'s "
+                             f"output stacked), got {tuple(obs.shape)}")
+        z = torch.as_tensor(np.asarray(latents, dtype=np.int64), device=self.device).reshape(-1)
+        if z.shape[0] != obs.shape[0]:
+            raise ValueError(f"{obs.shape[0]} observations but {z.shape[0]} latents")
+        if len(z) and (int(z.min()) < 0 or int(z.max()) >= self.num_latents):
+            raise ValueError(f"latents must be in [0, {self.num_latents})")
+        return obs, z
+
+    def act(self, observations: np.ndarray, latents: np.ndarray,
+            deterministic: bool = True) -> np.ndarray:
+        """Batched actions ``[N, *action_shape]`` for flattened observations ``[N, D]``."""
+        obs, z = self._latent_input(observations, latents)
+        with torch.inference_mode():
+            x = torch.cat([obs[:, :self._policy_dim], self._eye[z]], dim=1)
+            if deterministic:
+                action = self.policy_net.mode(x)
+            else:
+                noise = torch.randn((len(z), self.action_size), generator=self._eval_gen,
+                                    device=self.device)
+                action, _ = self.policy_net.sample(x, noise)
+        return self._to_env_action(action.cpu().numpy())
+
+    def discriminator_log_prob(self, observations: np.ndarray, latents: np.ndarray) -> np.ndarray:
+        """log q(z|s) ``[N]`` for flattened observations ``[N, D]``."""
+        obs, z = self._latent_input(observations, latents)
+        with torch.inference_mode():
+            log_q = self.discriminator.log_prob(self._disc_input(obs), z)
+        return log_q.double().cpu().numpy()
+
+    def intrinsic_reward(self, next_observations: np.ndarray, latents: np.ndarray) -> np.ndarray:
+        """alpha (log q(z|s') - log p(z)) ``[N]`` (before the gate)."""
+        return self.config.alpha * (self.discriminator_log_prob(next_observations, latents)
+                                    + self._log_k)
+
+    # =========================================================================== checkpoints
+    def state_dict(self) -> dict[str, Any]:
+        """The whole training state (CPU tensors and plain values only)."""
+        return {
+            "kind": "DiversityAgent",
+            "config": self.config.to_dict(),
+            "seed": self.seed,
+            "observation_size": self.observation_size,
+            "action_size": self.action_size,
+            "policy": self.policy_net.state_dict(),
+            "critic": self.critic.state_dict(),
+            "target_critic": self.target_critic.state_dict(),
+            "discriminator": self.discriminator.state_dict(),
+            "log_temperature": self.log_temperature.detach().cpu().clone(),
+            "optimizer": self.optimizer.state_dict(),
+            "replay": self.buffer.state_dict(),
+            "rng": {"train": self._gen.get_state(), "latent": self._latent_gen.get_state(),
+                    "eval": self._eval_gen.get_state()},
+            "counters": {"env_steps": self.env_steps, "num_updates": self.num_updates,
+                         "num_episodes": self.num_episodes},
+            "episode": {"latent": self._latent, "length": self._episode_length,
+                        "obs": None if self._obs is None else torch.from_numpy(self._obs.copy()),
+                        "last_episode": self.last_episode},
+        }
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if not isinstance(state, Mapping) or state.get("kind") != "DiversityAgent":
+            raise CheckpointError("the checkpoint does not hold a DiversityAgent state")
+        saved = state["config"]
+        mine = self.config.to_dict()
+        diff = [f"{k}: checkpoint {saved.get(k)!r} vs agent {mine[k]!r}"
+                for k in _STRUCTURAL if saved.get(k) != mine[k]]
+        for key, value in (("observation_size", self.observation_size),
+                           ("action_size", self.action_size)):
+            if state[key] != value:
+                diff.append(f"{key}: checkpoint {state[key]} vs agent {value}")
+        if diff:
+            raise CheckpointError("the checkpoint was written for a different agent ("
+                                  + "; ".join(diff) + ")")
+        try:
+            self.policy_net.load_state_dict(state["policy"])
+            self.critic.load_state_dict(state["critic"])
+            self.target_critic.load_state_dict(state["target_critic"])
+            self.discriminator.load_state_dict(state["discriminator"])
+            with torch.no_grad():
+                self.log_temperature.copy_(state["log_temperature"])
+            self.optimizer.load_state_dict(state["optimizer"])
+            self.buffer.load_state_dict(state["replay"])
+        except (RuntimeError, ValueError, KeyError) as err:
+            raise CheckpointError(f"the checkpoint does not fit this agent: {err}") from None
+        self._gen.set_state(state["rng"]["train"])
+        self._latent_gen.set_state(state["rng"]["latent"])
+        self._eval_gen.set_state(state["rng"]["eval"])
+        counters = state["counters"]
+        self.env_steps = int(counters["env_steps"])
+        self.num_updates = int(counters["num_updates"])
+        self.num_episodes = int(counters["num_episodes"])
+        episode = state["episode"]
+        self._latent = int(episode["latent"])
+        self._episode_length = int(episode["length"])
+        self._obs = None if episode["obs"] is None else episode["obs"].numpy().copy()
+        self._obs_source = None
+        self.last_episode = episode["last_episode"]
+        self._act_in[0, self._policy_dim:] = 0.0
+        self._act_in[0, self._policy_dim + self._latent] = 1.0

@@ -1,0 +1,1 @@
+"""smerl_dmc: foundations (replay, networks, loop, evaluation, checkpoints, metrics)."""

@@ -1,0 +1,231 @@
+"""A preallocated FIFO replay buffer of transitions grouped into episodes.
+
+Every transition row holds ``obs | action | reward | next_obs | discount`` in one float32 tensor
+(one write per step, one gather per minibatch) plus its ``latent`` and ``episode`` id (int64).
+Episodes are numbered 0, 1, 2, ...; the buffer keeps each episode's *own* final task return
+(the sum of the rewards added for it, in float64) in a table indexed by ``episode % capacity``.
+Because FIFO order keeps the ids present in the buffer consecutive and every episode has at least
+one transition, at most ``capacity`` ids are alive at once, so the table never collides. A slot
+reused by a later episode therefore never reports an earlier episode's rewards (the official
+code's "stale reward" quirk cannot happen here).
+
+Sampling is uniform over the stored transitions of **completed** episodes: the transitions of the
+running episode wait until it ends (as in the official code, which pushes a path only when it is
+finished), so every sampled transition knows its episode's final return. The completed
+transitions always form one contiguous ring segment ending just before the running episode's first
+slot, which makes sampling one ``randint`` and one modulo, no Python loop.
+
+Discounts are stored as given by the environment: 0 on true termination, 1 on time-limit
+truncation (which therefore bootstraps).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+import torch
+
+
+class Batch(NamedTuple):
+    """A minibatch of transitions (all tensors on the buffer's device, first dim = batch)."""
+
+    obs: torch.Tensor             # [B, D] float32
+    action: torch.Tensor          # [B, A] float32
+    reward: torch.Tensor          # [B] float32, the task reward as given by the environment
+    next_obs: torch.Tensor        # [B, D] float32
+    discount: torch.Tensor        # [B] float32, 0 on termination
+    latent: torch.Tensor          # [B] int64
+    episode: torch.Tensor         # [B] int64 episode id
+    episode_return: torch.Tensor  # [B] float64, the episode's final task return (0 if running)
+    episode_complete: torch.Tensor  # [B] bool, False for the running episode's transitions
+
+
+class ReplayBuffer:
+    """Preallocated transition buffer (see module docstring)."""
+
+    def __init__(self, capacity: int, obs_dim: int, action_dim: int, *,
+                 device: str | torch.device = "cpu"):
+        if capacity <= 0:
+            raise ValueError(f"replay capacity must be positive, got {capacity}")
+        self.capacity = int(capacity)
+        self.obs_dim = int(obs_dim)
+        self.action_dim = int(action_dim)
+        self.device = torch.device(device)
+        d, a = self.obs_dim, self.action_dim
+        # Column layout of a row: obs | action | reward | next_obs | discount.
+        self._obs = slice(0, d)
+        self._action = slice(d, d + a)
+        self._reward = d + a
+        self._next_obs = slice(d + a + 1, 2 * d + a + 1)
+        self._discount = 2 * d + a + 1
+        self.row_width = 2 * d + a + 2
+
+        self.data = torch.zeros(self.capacity, self.row_width, dtype=torch.float32,
+                                device=self.device)
+        self.latent = torch.zeros(self.capacity, dtype=torch.int64, device=self.device)
+        self.episode = torch.zeros(self.capacity, dtype=torch.int64, device=self.device)
+        self.episode_return = torch.zeros(self.capacity, dtype=torch.float64, device=self.device)
+        self.episode_complete = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
+        # CPU: write rows straight into the tensors' memory; other devices: stage, then copy.
+        self._row = np.zeros(self.row_width, dtype=np.float32)
+        self._row_t = torch.from_numpy(self._row)
+        self._views()
+        self._reset_counters()
+
+    def _views(self) -> None:
+        if self.device.type == "cpu":
+            self._data_np = self.data.numpy()
+            self._latent_np = self.latent.numpy()
+            self._episode_np = self.episode.numpy()
+        else:
+            self._data_np = self._latent_np = self._episode_np = None
+
+    def _reset_counters(self) -> None:
+        self.total_added = 0          # transitions ever added
+        self.num_episodes = 0         # completed episodes ever
+        self.running_length = 0       # transitions of the running episode
+        self.running_return = 0.0     # task return of the running episode so far
+
+    # ----------------------------------------------------------------------------- sizes
+    @property
+    def size(self) -> int:
+        """Transitions stored (completed episodes and the running one)."""
+        return min(self.total_added, self.capacity)
+
+    @property
+    def num_sampleable(self) -> int:
+        """Stored transitions of completed episodes (what ``sample`` draws from)."""
+        return max(0, self.size - self.running_length)
+
+    @property
+    def current_episode(self) -> int:
+        """Id of the running episode (the next transition's episode)."""
+        return self.num_episodes
+
+    @property
+    def _ptr(self) -> int:
+        return self.total_added % self.capacity
+
+    # ----------------------------------------------------------------------------- writing
+    def add(self, obs: np.ndarray, action: np.ndarray, reward: float, discount: float,
+            next_obs: np.ndarray, latent: int) -> None:
+        """Append one transition to the running episode."""
+        ptr = self._ptr
+        ep = self.num_episodes
+        row = self._data_np[ptr] if self._data_np is not None else self._row
+        row[self._obs] = obs
+        row[self._action] = action
+        row[self._reward] = reward
+        row[self._next_obs] = next_obs
+        row[self._discount] = discount
+        if self._data_np is not None:
+            self._latent_np[ptr] = latent
+            self._episode_np[ptr] = ep
+        else:
+            self.data[ptr].copy_(self._row_t, non_blocking=False)
+            self.latent[ptr] = latent
+            self.episode[ptr] = ep
+        if self.running_length == 0:
+            slot = ep % self.capacity
+            self.episode_return[slot] = 0.0
+            self.episode_complete[slot] = False
+        self.total_added += 1
+        self.running_length += 1
+        self.running_return += float(reward)
+
+    def end_episode(self) -> float:
+        """Close the running episode; returns its task return (the sum of its own rewards)."""
+        if self.running_length == 0:
+            raise RuntimeError("end_episode() called with no transition in the running episode")
+        ret = self.running_return
+        slot = self.num_episodes % self.capacity
+        self.episode_return[slot] = ret
+        self.episode_complete[slot] = True
+        self.num_episodes += 1
+        self.running_length = 0
+        self.running_return = 0.0
+        return ret
+
+    # ----------------------------------------------------------------------------- reading
+    def running_indices(self) -> torch.Tensor:
+        """Slots of the running episode's stored transitions, oldest first."""
+        n = min(self.running_length, self.capacity)
+        start = self.total_added - n
+        return torch.arange(start, self.total_added, device=self.device) % self.capacity
+
+    def last_episode_indices(self, length: int) -> torch.Tensor:
+        """Slots of the ``length`` most recently added transitions, oldest first."""
+        length = min(length, self.size)
+        return torch.arange(self.total_added - length, self.total_added,
+                            device=self.device) % self.capacity
+
+    def sample_indices(self, batch_size: int, generator: torch.Generator | None = None
+                       ) -> torch.Tensor:
+        """Uniform slots among completed episodes' transitions."""
+        n = self.num_sampleable
+        if n <= 0:
+            raise RuntimeError("replay buffer holds no transition of a completed episode yet")
+        first_running = self.total_added - self.running_length  # one past the newest completed
+        offsets = torch.randint(n, (batch_size,), generator=generator, device=self.device)
+        return (first_running - 1 - offsets) % self.capacity
+
+    def gather(self, indices: torch.Tensor) -> Batch:
+        rows = self.data[indices]
+        episode = self.episode[indices]
+        slot = episode % self.capacity
+        return Batch(
+            obs=rows[:, self._obs],
+            action=rows[:, self._action],
+            reward=rows[:, self._reward],
+            next_obs=rows[:, self._next_obs],
+            discount=rows[:, self._discount],
+            latent=self.latent[indices],
+            episode=episode,
+            episode_return=self.episode_return[slot],
+            episode_complete=self.episode_complete[slot],
+        )
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> Batch:
+        return self.gather(self.sample_indices(batch_size, generator))
+
+    # ----------------------------------------------------------------------------- state
+    def state_dict(self) -> dict:
+        """Only the filled part of the storage is saved (a fresh run's checkpoint stays small)."""
+        n = self.size
+        n_ep = min(self.num_episodes + 1, self.capacity)
+        return {
+            "capacity": self.capacity,
+            "obs_dim": self.obs_dim,
+            "action_dim": self.action_dim,
+            "data": self.data[:n].cpu().clone(),
+            "latent": self.latent[:n].cpu().clone(),
+            "episode": self.episode[:n].cpu().clone(),
+            "episode_return": self.episode_return[:n_ep].cpu().clone(),
+            "episode_complete": self.episode_complete[:n_ep].cpu().clone(),
+            "total_added": self.total_added,
+            "num_episodes": self.num_episodes,
+            "running_length": self.running_length,
+            "running_return": self.running_return,
+        }
+
+    def load_state_dict(self, state: dict) -> None:
+        for key in ("capacity", "obs_dim", "action_dim"):
+            if int(state[key]) != getattr(self, key):
+                raise ValueError(f"replay buffer {key} differs: checkpoint {state[key]}, "
+                                 f"buffer {getattr(self, key)}")
+        n, n_ep = state["data"].shape[0], state["episode_return"].shape[0]
+        self.data.zero_()
+        self.latent.zero_()
+        self.episode.zero_()
+        self.episode_return.zero_()
+        self.episode_complete.zero_()
+        self.data[:n].copy_(state["data"])
+        self.latent[:n].copy_(state["latent"])
+        self.episode[:n].copy_(state["episode"])
+        self.episode_return[:n_ep].copy_(state["episode_return"])
+        self.episode_complete[:n_ep].copy_(state["episode_complete"])
+        self.total_added = int(state["total_added"])
+        self.num_episodes = int(state["num_episodes"])
+        self.running_length = int(state["running_length"])
+        self.running_return = float(state["running_return"])
