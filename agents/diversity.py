@@ -98,6 +98,8 @@ class LatentPolicy:
 class DiversityAgent:
     """Latent-conditioned SAC with a discriminator q(z|s) and a per-trajectory reward gate."""
 
+    stat_keys = STAT_KEYS  # keys of update()'s dict
+
     def __init__(self, observation_spec, action_spec: specs.BoundedArray,
                  config: DiversityConfig, seed: int):
         if not isinstance(config, DiversityConfig):

@@ -13,8 +13,9 @@ Each finished episode gives one flat dict (see smerl_dmc.metrics): the loop's ow
 (``episode``, ``env_steps``, ``episode_length``, ``task_return``), the agent's ``last_episode``
 summary when it has one (latent, gate_open, intrinsic_return, ...), the means of the dicts
 ``agent.update()`` returned during the episode (losses, temperature, ...; NaN before learning
-starts), ``updates`` (how many of those there were), ``steps_per_second`` (env steps incl.
-updates per wall-clock second during the episode) and ``wall_time`` (seconds spent in run()).
+starts, for the keys the agent declares in ``agent.stat_keys``), ``updates`` (how many of those
+there were), ``steps_per_second`` (env steps incl. updates per wall-clock second during the
+episode) and ``wall_time`` (seconds spent in run()).
 """
 
 from __future__ import annotations
@@ -75,7 +76,8 @@ class EnvironmentLoop:
         self._episode_wall = 0.0
         self._episode_steps_timed = 0
         self._update_means = MeanAccumulator()
-        self._update_keys: tuple[str, ...] = ()
+        # Keys of update()'s dicts, known before learning starts if the agent declares them.
+        self._update_keys: tuple[str, ...] = tuple(getattr(agent, "stat_keys", ()))
 
     def run(self, num_steps: int) -> list[dict[str, Any]]:
         """Take ``num_steps`` environment steps; returns the episodes finished meanwhile."""

@@ -63,7 +63,7 @@ class ReferenceSMERL:
                           strict=True))
         pairs.append((agent.log_temperature, self.log_temperature))
         opt_of = {}
-        for name, opt in self.opts.items():
+        for opt in self.opts.values():
             for p in opt.param_groups[0]["params"]:
                 opt_of[p] = opt
         for pair in pairs:
