@@ -22,6 +22,7 @@ environment.
 from __future__ import annotations
 
 import collections
+import zlib
 
 import dm_env
 import mujoco
@@ -77,6 +78,7 @@ class _Extras:
         kind, keys, pos, has_gauss, cached = self._random_state.get_state()
         assert kind == "MT19937"
         state = {
+            "env/fingerprint": self._fingerprint(),
             "physics/state": phys,
             "physics/signature": np.array(int(sig), np.int64),
             "env/reset_next_step": np.array(self._reset_next_step, np.bool_),
@@ -89,8 +91,22 @@ class _Extras:
         state.update(self._task.get_state())
         return state
 
+    def _fingerprint(self) -> np.ndarray:
+        """Which environment a state belongs to: task/perturbation name and model sizes."""
+        m = self._physics.model.ptr
+        pert = self.perturbation.name if self.perturbation is not None else ""
+        code = zlib.crc32(f"{self.task_name}/{pert}".encode())
+        return np.array([code, m.nq, m.nv, m.nu, m.na, m.nbody, m.ngeom], np.int64)
+
     def set_state(self, state: dict) -> None:
         """Restores ``get_state()`` output (into this or a freshly loaded identical env)."""
+        mine = self._fingerprint()
+        theirs = np.asarray(state.get("env/fingerprint", ()), np.int64)
+        if theirs.shape != mine.shape or not np.array_equal(theirs, mine):
+            pert = self.perturbation.name if self.perturbation is not None else None
+            raise ValueError(
+                "this state does not fit this environment (it was saved from another task, "
+                f"perturbation or model); this is {self.task_name!r} with perturbation {pert!r}")
         physics = self._physics
         m, d = physics.model.ptr, physics.data.ptr
         sig = int(state["physics/signature"])

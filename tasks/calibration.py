@@ -1,0 +1,178 @@
+"""Measurements behind docs/tasks.md: force calibration and healthy thresholds.
+
+    MUJOCO_GL=disable python -m tasks.calibration            # both tables (needs gymnasium)
+
+Force calibration. The official force perturbation pushes dof 4 of the Gym models with
+``-level`` during control steps 10..15. For each robot this script runs, from rest and with zero
+control, at SMERL's control dt:
+
+- the Gym model (gymnasium's ``half_cheetah.xml``, ``walker2d.xml``, ``hopper.xml``, the models
+  of the official code, with its frame skip 5), force ``-level`` on dof 4 in steps 10..15;
+- the dm model in this package's task, force ``sign * scale * level`` on the named joint in the
+  same steps,
+
+and compares the change of that joint's angle at the end of the window against the unforced run.
+The fitted scale is the one (grid 0.01) that minimises the squared log-ratio of the angle
+changes' magnitudes over the lowest ``FIT_LEVELS`` levels of the grid. Higher levels press the
+joint into its limit, and there the response measures the limits (Gym's are softer), not the
+push: for the cheetah no scale matches both ends (dm/Gym ratio 0.95..1.04 at levels 100..500
+with scale 1, falling to 0.68 at 1900, and still 0.82 at 1900 with scale 2, which makes level
+100 1.5x too strong). The sign is chosen so that the push bends the joint the same way
+(flexion) as in the official code (the dm hopper's knee axis is flipped).
+
+Healthy thresholds. For walker and hopper: torso height and pitch just after reset (standing)
+and after 3 s of zero control (fallen), and the task's ``healthy()`` in both states.
+"""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import mujoco
+import numpy as np
+
+import tasks
+from tasks import perturbations
+
+GYM_MODELS = {
+    "cheetah_goal": ("half_cheetah.xml", 5),
+    "walker_velocity": ("walker2d.xml", 5),
+    "hopper_velocity": ("hopper.xml", 5),
+}
+GYM_DOF = 4  # the official code writes force[4]
+FIT_LEVELS = 5  # the scale is fitted on the lowest 5 levels of the grid (see module doc)
+
+
+def _gym_assets_dir() -> str:
+    try:
+        import gymnasium.envs.mujoco as gm
+    except ImportError as e:  # pragma: no cover - depends on the [test]/[bench] extra
+        raise SystemExit("force calibration needs gymnasium (pip install -e .[test])") from e
+    return os.path.join(os.path.dirname(gm.__file__), "assets")
+
+
+def _rest_qpos(model: mujoco.MjModel) -> np.ndarray:
+    """qpos0 with limited hinges/slides clipped into their range (the dm hopper's knee range,
+    5..150 deg, excludes 0; the tasks' reset clips the same way)."""
+    qpos = model.qpos0.copy()
+    for j in range(model.njnt):
+        if model.jnt_limited[j] and model.jnt_type[j] in (2, 3):  # slide, hinge
+            a = model.jnt_qposadr[j]
+            qpos[a] = np.clip(qpos[a], *model.jnt_range[j])
+    return qpos
+
+
+def _joint_change(model, dof: int, root_z_adr: int, frame_skip: int, force: float,
+                  protocol: str) -> float:
+    """Angle change of ``dof``'s joint at the end of the window (steps 10..15) vs no force.
+
+    ``ground``: from rest on the floor, gravity on. ``air``: gravity off and lifted 1 m, so
+    that nothing touches: the joint's own response (inertia, armature, damping, limits).
+    """
+    model = copy.copy(model)
+    if protocol == "air":
+        model.opt.gravity[:] = 0.0
+    qadr = model.jnt_qposadr[model.dof_jntid[dof]]
+    angles = []
+    for f in (0.0, force):
+        data = mujoco.MjData(model)
+        data.qpos[:] = _rest_qpos(model)
+        if protocol == "air":
+            data.qpos[root_z_adr] += 1.0
+        mujoco.mj_forward(model, data)
+        for step in range(1, perturbations.PULSE_END + 1):
+            active = perturbations.WINDOW_START <= step <= perturbations.PULSE_END
+            data.qfrc_applied[dof] = f if active else 0.0
+            mujoco.mj_step(model, data, frame_skip)
+        angles.append(float(data.qpos[qadr]))
+    return angles[1] - angles[0]
+
+
+def _gym_model(name: str):
+    xml, frame_skip = GYM_MODELS[name]
+    model = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), xml))
+    rootz = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "rootz")]
+    return model, GYM_DOF, int(rootz), frame_skip
+
+
+def _dm_model(name: str):
+    env = tasks.load(name, seed=0)
+    physics = env.physics
+    robot = env.task.robot
+    cal = perturbations.FORCE_CALIBRATION[name]
+    dof = int(physics.bind(robot.joint(cal.joint)).dofadr)
+    rootz = int(physics.bind(robot.joint(robot.spec.root_z)).qposadr)
+    return physics.model.ptr, dof, rootz, robot.spec.substeps
+
+
+def calibrate(name: str, protocol: str = "air") -> dict:
+    """Gym and dm angle changes over the level grid; the fitted scale (see module doc)."""
+    grid = tasks.levels(name, "force")
+    cal = perturbations.FORCE_CALIBRATION[name]
+    gm, gdof, grz, gskip = _gym_model(name)
+    dm_model, ddof, drz, dskip = _dm_model(name)
+    gym = np.array([_joint_change(gm, gdof, grz, gskip, -lv, protocol) for lv in grid])
+
+    def dm(scale, levels=grid):
+        return np.array([_joint_change(dm_model, ddof, drz, dskip, cal.sign * scale * lv,
+                                       protocol) for lv in levels])
+
+    fit = grid[:FIT_LEVELS]
+
+    def error(scale):
+        return float(np.sum((np.log(np.abs(dm(scale, fit)))
+                             - np.log(np.abs(gym[:FIT_LEVELS]))) ** 2))
+
+    coarse = np.round(np.arange(0.05, 2.0001, 0.05), 3)
+    best = float(coarse[int(np.argmin([error(s) for s in coarse]))])
+    fine = np.round(np.arange(max(0.01, best - 0.05), best + 0.0501, 0.01), 3)
+    best = float(fine[int(np.argmin([error(s) for s in fine]))])
+    return {
+        "task": name, "protocol": protocol, "joint": cal.joint, "sign": cal.sign,
+        "configured_scale": cal.scale, "fitted_scale": best, "levels": grid, "gym": gym,
+        "dm_scale1": dm(1.0), "dm_configured": dm(cal.scale),
+    }
+
+
+def healthy_check(name: str, seconds: float = 3.0) -> dict:
+    env = tasks.load(name, seed=0)
+    env.reset()
+    task = env.task
+    robot = task.robot
+    physics = env.physics
+    standing = (robot.torso_height(), robot.pitch(), task.healthy())
+    n = int(round(seconds / physics.timestep()))
+    physics.data.ctrl[:] = 0.0
+    physics.step(n)
+    fallen = (robot.torso_height(), robot.pitch(), task.healthy())
+    return {"task": name, "standing": standing, "fallen": fallen}
+
+
+def main():
+    print("## Force calibration (zero control, from rest, window steps 10..15)")
+    for protocol in ("air", "ground"):
+        print(f"\n### protocol: {protocol}\n")
+        print("| task | joint | sign | scale (configured / fitted) | level | Gym dtheta | "
+              "dm dtheta, scale 1 | dm dtheta, configured | ratio dm/Gym |")
+        print("|---|---|---|---|---|---|---|---|---|")
+        for name in ("cheetah_goal", "walker_velocity", "hopper_velocity"):
+            r = calibrate(name, protocol)
+            ratio = np.abs(r["dm_configured"]) / np.abs(r["gym"])
+            for i in (0, 4, 9, 18):
+                print(f"| {name} | {r['joint']} | {r['sign']:+.0f} | {r['configured_scale']} / "
+                      f"{r['fitted_scale']} | {r['levels'][i]:g} | {r['gym'][i]:+.3f} | "
+                      f"{r['dm_scale1'][i]:+.3f} | {r['dm_configured'][i]:+.3f} | "
+                      f"{ratio[i]:.2f} |")
+            print(f"| {name} | | | | all {len(ratio)} levels | | | | "
+                  f"{ratio.min():.2f}..{ratio.max():.2f} |")
+    print("\n## Healthy thresholds (torso z, pitch, healthy)\n")
+    for name in ("walker_velocity", "hopper_velocity"):
+        r = healthy_check(name)
+        s, f = r["standing"], r["fallen"]
+        print(f"{name}: standing z={s[0]:.3f} pitch={s[1]:+.3f} healthy={s[2]}; "
+              f"after 3 s zero control z={f[0]:.3f} pitch={f[1]:+.3f} healthy={f[2]}")
+
+
+if __name__ == "__main__":
+    main()
