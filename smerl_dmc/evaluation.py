@@ -36,6 +36,8 @@ import numpy as np
 # reporting episodes never share a seed, so reported episodes are fresh ones.
 SELECT_PHASE = 0
 REPORT_PHASE = 1
+TRAIN_PHASE = 2             # the end-of-training per-latent returns (launchers.train)
+UNPERTURBED_LEVEL = 999_999  # level index of the unperturbed-task measurement
 
 
 def episode_seed(base_seed: int, level_index: int, phase: int, latent: int, episode: int) -> int:

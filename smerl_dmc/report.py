@@ -58,7 +58,8 @@ def load_run(workdir: str) -> dict:
         with open(p) as f:
             evals[os.path.splitext(os.path.basename(p))[0]] = json.load(f)
     paths = None
-    found = sorted(glob.glob(os.path.join(workdir, "recordings", "*.paths.npz")))
+    found = sorted(glob.glob(os.path.join(workdir, "recordings", "*.paths.npz")),
+                   key=lambda p: (not p.endswith("train.paths.npz"), p))  # the training task first
     if found:
         with np.load(found[0]) as data:
             paths = {int(k.split("_")[1]): data[k] for k in data.files if k.startswith("latent_")}
@@ -68,7 +69,7 @@ def load_run(workdir: str) -> dict:
         "task": cfg["task"],
         "method": cfg["method"],
         "seed": int(cfg.get("seed", 0)),
-        "alpha": agent.get("diversity_weight"),
+        "alpha": agent.get("alpha"),
         "eps_fraction": agent.get("eps_fraction"),
         "label": os.path.basename(os.path.normpath(workdir)),
         "evals": evals,

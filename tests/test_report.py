@@ -18,7 +18,7 @@ def write_run(root, name, *, task, method, seed, reported, select_means, alpha=1
     os.makedirs(os.path.join(wd, "eval"))
     with open(os.path.join(wd, "config.json"), "w") as f:
         json.dump({"task": task, "method": method, "seed": seed,
-                   "agent": {"diversity_weight": alpha, "eps_fraction": eps}}, f)
+                   "agent": {"alpha": alpha, "eps_fraction": eps}}, f)
     per_level = []
     for lv, rep, means in zip(LEVELS, reported, select_means, strict=True):
         per_level.append({"level": lv, "latents": list(range(len(means))),

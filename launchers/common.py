@@ -1,0 +1,169 @@
+"""Shared launcher plumbing: ``--config.X=...`` overrides, run directories, clean failures.
+
+Every launcher is one absl process. A user error (unknown task, method, perturbation or config
+key, a missing or foreign workdir) ends in one ``error: ...`` line naming what is valid and exit
+code 2, with nothing half-written (files are written to a temp name and renamed).
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import os
+import sys
+import tempfile
+from collections.abc import Callable
+
+from absl import app
+
+CONFIG_PREFIX = "--config."
+
+
+class UserError(Exception):
+    """A mistake in the command line or the run directory: reported in one line, exit code 2."""
+
+
+def split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
+    """Pulls ``--config.a.b=value`` (or ``--config.a.b value``) out of argv."""
+    rest, overrides = [argv[0]], {}
+    i = 1
+    while i < len(argv):
+        arg = argv[i]
+        if arg.startswith(CONFIG_PREFIX):
+            key = arg[len(CONFIG_PREFIX):]
+            if "=" in key:
+                key, value = key.split("=", 1)
+            elif i + 1 < len(argv):
+                value = argv[i + 1]
+                i += 1
+            else:
+                raise UserError(f"{arg} needs a value")
+            overrides[key] = value
+        else:
+            rest.append(arg)
+        i += 1
+    return rest, overrides
+
+
+def _parse_value(text: str, current, key: str):
+    if isinstance(current, bool):
+        low = text.lower()
+        if low in ("1", "true", "yes"):
+            return True
+        if low in ("0", "false", "no"):
+            return False
+        raise UserError(f"config.{key} is a bool; got {text!r}")
+    if isinstance(current, int):
+        try:
+            return int(text.replace("_", ""))
+        except ValueError:
+            try:
+                as_float = float(text)
+            except ValueError:
+                raise UserError(f"config.{key} is an int; got {text!r}") from None
+            if not as_float.is_integer():
+                raise UserError(f"config.{key} is an int; got {text!r}") from None
+            return int(as_float)
+    if isinstance(current, float):
+        try:
+            return float(text)
+        except ValueError:
+            raise UserError(f"config.{key} is a float; got {text!r}") from None
+    if isinstance(current, (tuple, list)):
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = [v for v in text.split(",") if v]
+        if not isinstance(value, (tuple, list)):
+            value = [value]
+        return type(current)(value)
+    if current is None:
+        try:
+            return ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            return text
+    return text
+
+
+def apply_overrides(config, overrides: dict[str, str]):
+    """Applies dotted overrides to a ConfigDict; an unknown key names the valid ones."""
+    for key, text in overrides.items():
+        node = config
+        parts = key.split(".")
+        for depth, part in enumerate(parts):
+            valid = sorted(node.keys())
+            if part not in valid:
+                where = "config." + ".".join(parts[:depth]) if depth else "config"
+                raise UserError(f"unknown config key config.{key}; valid keys of {where}: "
+                                + ", ".join(valid))
+            if depth == len(parts) - 1:
+                with node.unlocked():
+                    node[part] = _parse_value(text, node[part], key)
+            else:
+                node = node[part]
+                if not hasattr(node, "keys"):
+                    raise UserError(f"config.{'.'.join(parts[:depth + 1])} is not a group")
+    return config
+
+
+def atomic_write_text(path: str, text: str) -> None:
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
+                               prefix=os.path.basename(path) + ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def atomic_write_json(path: str, obj) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def read_run_config(workdir: str) -> dict:
+    path = os.path.join(workdir, "config.json")
+    if not os.path.isdir(workdir):
+        raise UserError(f"workdir {workdir} does not exist")
+    if not os.path.exists(path):
+        raise UserError(f"{workdir} is not a smerl_dmc run directory (no config.json)")
+    try:
+        with open(path) as f:
+            cfg = json.load(f)
+    except json.JSONDecodeError as e:
+        raise UserError(f"{path} is not valid JSON: {e}") from None
+    if not isinstance(cfg, dict) or cfg.get("format") != "smerl_dmc.run/1":
+        raise UserError(f"{workdir} is not a smerl_dmc run directory (foreign config.json)")
+    return cfg
+
+
+def check_choice(kind: str, value: str, valid) -> str:
+    if value not in valid:
+        raise UserError(f"unknown {kind} {value!r}; valid: {', '.join(valid)}")
+    return value
+
+
+def main_with_errors(main: Callable[[list[str]], None]) -> None:
+    """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2)."""
+
+    def wrapped(argv):
+        try:
+            main(argv)
+        except UserError as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(2)
+
+    try:
+        argv, overrides = split_config_overrides(sys.argv)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+    global CONFIG_OVERRIDES
+    CONFIG_OVERRIDES = overrides
+    app.run(wrapped, argv=argv)
+
+
+CONFIG_OVERRIDES: dict[str, str] = {}

@@ -1,0 +1,69 @@
+"""The paper's hyper-parameters per task and method, as ml_collections ConfigDicts.
+
+``get_config(task, method)`` is what ``launchers.train`` runs; every field can be overridden on the
+command line as ``--config.X=...`` (e.g. ``--config.total_steps=20000``,
+``--config.agent.alpha=1.0``, ``--config.agent.r_sac=-6.5``). Sources: appendix Tables 2-3 and the
+official code (docs/agents.md): budgets nav2d 50k, cheetah_goal 200k, walker/hopper 1M env steps;
+2×256 ReLU (nav2d 2×32), batch 256 (nav2d 128), τ 0.005 (nav2d 0.01), ε = 0.1·|R_SAC| (nav2d
+0.05), α = 10 for SMERL and 0.5 for SAC+DIAYN, Adam 3e-4, γ 0.99, one update per env step.
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+import agents
+import tasks
+
+BUDGETS = {
+    "nav2d": 50_000,
+    "cheetah_goal": 200_000,
+    "walker_velocity": 1_000_000,
+    "hopper_velocity": 1_000_000,
+}
+EPISODE_STEPS = {"nav2d": 100, "cheetah_goal": 500, "walker_velocity": 200, "hopper_velocity": 200}
+# Per-task agent overrides of the continuous-control defaults in agents.DiversityConfig.
+TASK_AGENT = {
+    "nav2d": dict(agents.PAPER_NAV2D),
+    "cheetah_goal": {},
+    "walker_velocity": {},
+    "hopper_velocity": {},
+}
+CHECKPOINT_EVERY = {"nav2d": 5_000, "cheetah_goal": 20_000, "walker_velocity": 50_000,
+                    "hopper_velocity": 50_000}
+RARL_BUDGET_FACTOR = 5  # the paper trains RARL for 5x the env steps of SAC
+ALL_METHODS = tuple(agents.METHODS) + ("rarl",)
+
+
+def agent_config(task: str, method: str, **overrides) -> dict:
+    """The agent section: the method's preset, the task's paper values, then ``overrides``."""
+    if method == "rarl":
+        return agents.rarl_config(task, **overrides).to_dict()
+    values = {**TASK_AGENT[task], "max_episode_steps": EPISODE_STEPS[task], **overrides}
+    return agents.method_config(method, **values).to_dict()
+
+
+def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.ConfigDict:
+    if task not in tasks.TASKS:
+        raise ValueError(f"unknown task {task!r}; valid: {', '.join(tasks.TASKS)}")
+    if method not in ALL_METHODS:
+        raise ValueError(f"unknown method {method!r}; valid: {', '.join(ALL_METHODS)}")
+    c = ml_collections.ConfigDict()
+    c.task = task
+    c.method = method
+    c.seed = 0
+    c.total_steps = BUDGETS[task] * (RARL_BUDGET_FACTOR if method == "rarl" else 1)
+    c.checkpoint_every = CHECKPOINT_EVERY[task]
+    c.log_every = 1_000              # env steps between progress lines / interval rows
+    c.r_sac_episodes = 10            # deterministic episodes that measure R_SAC
+    c.agent = ml_collections.ConfigDict(agent_config(task, method))
+    c.env = ml_collections.ConfigDict()  # extra tasks.load options for training
+    c.eval = ml_collections.ConfigDict({
+        "n_select": 5,               # deterministic episodes per latent to select the best
+        "n_report": 5,               # fresh episodes of the selected latent, reported
+        "workers": 0,                # processes; 0 = every core
+        "seed": 0,                   # base of the evaluation episodes' seeds
+        "perturbations": tuple(tasks.PERTURBATIONS[task]),
+        "force_mode": "pulse",       # 'pulse' (steps 10-15, the paper) or 'sustained'
+    })
+    return c

@@ -1,0 +1,103 @@
+"""Few-shot evaluation of a trained run on a perturbation grid (the paper's protocol).
+
+    python -m launchers.evaluate --workdir=DIR --perturbation=obstacle   # or =all
+
+For each level, each latent runs ``n_select`` deterministic episodes; the best latent (highest
+mean) then runs ``n_report`` fresh episodes, whose mean is the reported return. Also measures every
+latent on the unperturbed task (for the sub-optimality figure). Writes ``DIR/eval/<p>.json``
+(atomically); levels are spread over every core. Defaults come from the run's ``config.eval``.
+"""
+
+from __future__ import annotations
+
+import functools
+import os
+import sys
+import time
+
+from absl import flags
+
+import tasks
+from launchers import common, runs
+from smerl_dmc import evaluation
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("workdir", None, "a finished training run directory")
+flags.DEFINE_string("perturbation", "all", "perturbation name, or 'all' for the task's every one")
+flags.DEFINE_integer("n_select", None, "selection episodes per latent (default: config.eval)")
+flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
+flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
+flags.DEFINE_bool("force", False, "re-evaluate even if eval/<perturbation>.json exists")
+
+
+def eval_path(workdir: str, perturbation: str) -> str:
+    return os.path.join(workdir, "eval", f"{perturbation}.json")
+
+
+def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, workers=None,
+             force: bool = False, progress: bool = True) -> dict:
+    config = runs.load_run_config(workdir)
+    runs.read_final(workdir)  # refuses unfinished runs
+    valid = tasks.PERTURBATIONS[config.task]
+    common.check_choice(f"perturbation for {config.task}", perturbation, valid)
+    path = eval_path(workdir, perturbation)
+    if os.path.exists(path) and not force:
+        import json
+
+        with open(path) as f:
+            return json.load(f)
+    n_select = int(n_select or config.eval.n_select)
+    n_report = int(n_report or config.eval.n_report)
+    workers = int(config.eval.workers if workers is None else workers) or os.cpu_count() or 1
+    levels = [float(x) for x in tasks.levels(config.task, perturbation)]
+    options = runs.perturbation_options(config, perturbation)
+    make_env = runs.eval_env_factory(config, perturbation, **options)
+    make_policy = functools.partial(runs.load_policy, workdir)
+    label = f"{config.task}/{config.method}/s{config.seed} {perturbation}"
+    t0 = time.perf_counter()
+
+    def report(done, total, result):
+        if progress:
+            print(f"[eval {label}] level {result['level']:g} ({done}/{total}): "
+                  f"selected z={result['selected_latent']} "
+                  f"return {result['reported_return']:.2f}  "
+                  f"({time.perf_counter() - t0:.0f}s)", file=sys.stderr, flush=True)
+
+    out = evaluation.evaluate_perturbation(
+        make_env, levels, make_policy=make_policy, n_select=n_select, n_report=n_report,
+        seed=int(config.eval.seed), workers=workers, progress=report)
+    # Every latent on the unperturbed task: sub-optimality of the selected latents (Figure 8).
+    agent = runs.load_policy(workdir)
+    base = evaluation.evaluate_level(runs.eval_env_factory(config, None), agent, 0.0,
+                                     evaluation.UNPERTURBED_LEVEL,
+                                     n_select=n_select, n_report=1, seed=int(config.eval.seed))
+    out.update({
+        "task": config.task, "method": config.method, "seed": int(config.seed),
+        "perturbation": perturbation, "perturbation_options": options,
+        "unperturbed_select_means": base["select_means"],
+        "unperturbed_select_returns": base["select_returns"],
+    })
+    common.atomic_write_json(path, out)
+    if progress:
+        print(f"[eval {label}] wrote {path} ({out['env_steps']} env steps, "
+              f"{out['env_steps_per_second']:.0f} steps/s)", file=sys.stderr)
+    return out
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    if not FLAGS.workdir:
+        raise common.UserError("--workdir is required")
+    if common.CONFIG_OVERRIDES:
+        raise common.UserError("evaluate takes no --config overrides; use its flags")
+    config = runs.load_run_config(FLAGS.workdir)
+    perts = (list(tasks.PERTURBATIONS[config.task]) if FLAGS.perturbation == "all"
+             else [FLAGS.perturbation])
+    for p in perts:
+        evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
+                 workers=FLAGS.workers, force=FLAGS.force)
+
+
+if __name__ == "__main__":
+    common.main_with_errors(main)

@@ -1,0 +1,64 @@
+"""Tables and figures like the paper's from several evaluated runs.
+
+    python -m launchers.report --runs='runs/nav2d/*' --out=runs/nav2d/report
+
+``--runs`` takes run directories and/or globs, comma separated. Writes ``report.md`` (robustness
+tables with bootstrap CIs, SMERL's per-latent tables), ``robustness_*.png`` (Figure 5),
+``latents_*.md`` (Tables 4-9), ``suboptimality_*.png`` (Figure 8), ``sensitivity_*.png``
+(Figures 6-7, when runs vary α or ε) and ``paths_*.png`` (latent paths from recordings).
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import sys
+
+from absl import flags
+
+from launchers import common
+from smerl_dmc import report
+
+FLAGS = flags.FLAGS
+flags.DEFINE_list("runs", None, "run directories or globs (comma separated)")
+flags.DEFINE_string("out", None, "output directory")
+
+
+def expand_runs(patterns) -> list[str]:
+    dirs = []
+    for pattern in patterns:
+        matches = sorted(glob.glob(pattern)) if any(c in pattern for c in "*?[") else [pattern]
+        for d in matches:
+            if os.path.isdir(d) and os.path.exists(os.path.join(d, "config.json")):
+                dirs.append(d)
+            elif not any(c in pattern for c in "*?["):
+                raise common.UserError(f"{d} is not a run directory (no config.json)")
+    if not dirs:
+        raise common.UserError(f"no run directories match {', '.join(patterns)}")
+    return dirs
+
+
+def make(run_dirs, out: str) -> dict:
+    records = []
+    for d in run_dirs:
+        common.read_run_config(d)  # refuses foreign directories with one clear line
+        records.append(report.load_run(d))
+    if not any(r["evals"] for r in records):
+        raise common.UserError("none of the runs has been evaluated (no eval/*.json); "
+                               "run launchers.evaluate first")
+    written = report.make_report(records, out)
+    print(f"report: {len(written['png'])} figures, {len(written['md'])} tables in {out}",
+          file=sys.stderr)
+    return written
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    if not FLAGS.runs or not FLAGS.out:
+        raise common.UserError("--runs and --out are required")
+    make(expand_runs(FLAGS.runs), FLAGS.out)
+
+
+if __name__ == "__main__":
+    common.main_with_errors(main)

@@ -1,0 +1,186 @@
+"""The paper's whole protocol for one task: ``python -m launchers.reproduce --task=nav2d``.
+
+1. train SAC (seed 0) and measure R_SAC: its mean deterministic return over
+   ``config.r_sac_episodes`` (10) episodes on the training task;
+2. train every method × seed (SMERL's threshold = R_SAC − ε, ε = eps_fraction·|R_SAC|), two runs
+   side by side on two cores;
+3. evaluate every run on every perturbation of the task (few-shot selection, reference §4);
+4. record every latent of SMERL seed 0 on the training task and on one perturbed level;
+5. report: robustness curves, per-latent tables, sub-optimality figure, latent paths.
+
+Resumable: finished stages are skipped (finished runs are not retrained, killed runs resume from
+their checkpoints, existing evaluations and recordings are kept). ``--preset=demo`` is the small
+budget of ``make demo``; ``--preset=paper`` the paper's budgets.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import time
+
+from absl import flags
+
+import tasks
+from launchers import common, configs, pool, runs
+
+FLAGS = flags.FLAGS
+flags.DEFINE_string("task", None, "task name")
+flags.DEFINE_enum("preset", "paper", ["paper", "demo"], "budgets: the paper's, or the demo's")
+flags.DEFINE_string("root", None, "directory holding every run (default runs/<task>)")
+flags.DEFINE_list("methods", None, "methods (default: the preset's)")
+flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
+flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
+
+# Per task: demo budgets that finish the whole pipeline in about 10 minutes on 2 cores.
+DEMO = {
+    "nav2d": dict(total_steps=12_000, seeds=(0,), methods=("sac", "sac_k", "diayn", "sac_diayn",
+                                                           "smerl"),
+                  eval={"n_select": 3, "n_report": 3}, record=("wall", 1.5)),
+}
+PAPER_SEEDS = (0, 1, 2)
+RECORD_LEVEL = {"nav2d": ("wall", 1.5), "cheetah_goal": ("obstacle", 0.2),
+                "walker_velocity": ("force", 50.0), "hopper_velocity": ("force", 50.0)}
+
+
+def _default_methods() -> tuple[str, ...]:
+    import agents
+
+    return tuple(m for m in configs.ALL_METHODS if m != "rarl" or hasattr(agents, "RarlAgent"))
+
+
+def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
+    if preset == "demo":
+        if task not in DEMO:
+            raise common.UserError(f"no demo preset for {task}; valid: {', '.join(DEMO)}")
+        p = DEMO[task]
+        overrides = {"total_steps": p["total_steps"]}
+        overrides.update({f"eval.{k}": v for k, v in p["eval"].items()})
+        default_methods, default_seeds, rec = p["methods"], p["seeds"], p["record"]
+    else:
+        overrides, default_methods = {}, _default_methods()
+        default_seeds, rec = PAPER_SEEDS, RECORD_LEVEL[task]
+    methods = tuple(methods or default_methods)
+    for m in methods:
+        common.check_choice("method", m, configs.ALL_METHODS)
+    try:
+        seeds = tuple(int(s) for s in (seeds or default_seeds))
+    except ValueError:
+        raise common.UserError(f"--seeds must be integers, got {seeds}") from None
+    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec}
+
+
+def run_name(method: str, seed: int) -> str:
+    return f"{method}-s{seed}"
+
+
+def train_job(root: str, task: str, method: str, seed: int, overrides: dict) -> pool.Job:
+    workdir = os.path.join(root, run_name(method, seed))
+    argv = pool.launcher_argv("train", task=task, method=method, seed=seed, workdir=workdir,
+                              resume=True, config=overrides)
+    return pool.Job(run_name(method, seed), argv, os.path.join(root, "logs",
+                                                                 f"{run_name(method, seed)}.log"))
+
+
+def _run_or_fail(jobs, parallel):
+    pool.run_jobs(jobs, parallel=parallel)
+    failed = [j for j in jobs if j.returncode != 0]
+    return failed
+
+
+def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
+              seeds=None, parallel: int | None = None) -> dict:
+    common.check_choice("task", task, tasks.TASKS)
+    root = root or os.path.join("runs", task)
+    p = plan(task, preset, methods, seeds)
+    os.makedirs(root, exist_ok=True)
+    t0 = time.perf_counter()
+    stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
+                            flush=True)
+
+    # 1. SAC seed 0 -> R_SAC
+    stage("1/5 train SAC seed 0 and measure R_SAC")
+    failed = _run_or_fail([train_job(root, task, "sac", 0, p["overrides"])], 1)
+    if failed:
+        raise common.UserError(f"SAC training failed; see {failed[0].log}")
+    sac_final = runs.read_final(os.path.join(root, run_name("sac", 0)))
+    r_sac = float(sac_final["latent_returns"][0])
+    eps = configs.get_config(task, "smerl").agent.eps_fraction
+    common.atomic_write_json(os.path.join(root, "r_sac.json"), {
+        "r_sac": r_sac, "eps_fraction": eps, "threshold": r_sac - eps * abs(r_sac),
+        "episodes": int(configs.get_config(task, "sac").r_sac_episodes)})
+    print(f"R_SAC = {r_sac:.3f}; SMERL threshold = {r_sac - eps * abs(r_sac):.3f}",
+          file=sys.stderr)
+
+    # 2. every method x seed
+    stage(f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds")
+    jobs = []
+    for method in p["methods"]:
+        for seed in p["seeds"]:
+            if method == "sac" and seed == 0:
+                continue
+            overrides = dict(p["overrides"])
+            if method != "rarl":
+                overrides["agent.r_sac"] = r_sac
+            jobs.append(train_job(root, task, method, seed, overrides))
+    failed = _run_or_fail(jobs, parallel)
+    run_dirs = [os.path.join(root, run_name(m, s)) for m in p["methods"] for s in p["seeds"]]
+    run_dirs = [d for d in run_dirs if runs.is_finished(d)]
+
+    # 3. evaluate every finished run on every perturbation
+    stage(f"3/5 evaluate {len(run_dirs)} runs on {', '.join(tasks.PERTURBATIONS[task])}")
+    from launchers import evaluate
+
+    for d in run_dirs:
+        for pert in tasks.PERTURBATIONS[task]:
+            evaluate.evaluate(d, pert, workers=parallel)
+
+    # 4. recordings of SMERL seed 0 (or the first latent method)
+    stage("4/5 record every latent")
+    from launchers import record
+
+    rec_dir = next((d for d in run_dirs if os.path.basename(d).startswith("smerl-")),
+                   run_dirs[0] if run_dirs else None)
+    recordings = []
+    if rec_dir is not None:
+        for pert, level in ((None, 0.0), p["record"]):
+            path = record.default_path(rec_dir, pert, level)
+            if not os.path.exists(path):
+                record.record(rec_dir, pert, level)
+            recordings.append(path)
+
+    # 5. report
+    stage("5/5 report")
+    from launchers import report
+
+    out = os.path.join(root, "report")
+    written = report.make(run_dirs, out)
+    summary = {"task": task, "preset": preset, "root": root, "r_sac": r_sac,
+               "runs": run_dirs, "failed": [j.name for j in failed], "report": out,
+               "figures": written["png"], "recordings": recordings,
+               "seconds": time.perf_counter() - t0}
+    common.atomic_write_json(os.path.join(root, "reproduce.json"), summary)
+    with open(os.path.join(out, "report.md")) as f:
+        print("\n" + f.read())
+    print(f"R_SAC = {r_sac:.3f}  ({len(run_dirs)} runs, {time.perf_counter() - t0:.0f}s)")
+    if failed:
+        print("FAILED runs: " + ", ".join(f"{j.name} (log {j.log})" for j in failed))
+    print(f"figures and tables: {out}/")
+    for path in recordings:
+        print(f"recording: rerun {path}")
+    return summary
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    if not FLAGS.task:
+        raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
+    summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
+                        seeds=FLAGS.seeds, parallel=FLAGS.parallel)
+    if summary["failed"]:
+        sys.exit(1)
+
+
+if __name__ == "__main__":
+    common.main_with_errors(main)

@@ -1,0 +1,229 @@
+"""Train one run: ``python -m launchers.train --task=T --method=M --seed=S --workdir=DIR``.
+
+Writes ``DIR/config.json``, ``DIR/metrics.csv`` (one row per episode, ``row=episode``, and one per
+log interval, ``row=interval``), TensorBoard events under ``DIR/tb`` when tensorboard is
+installed, ``DIR/checkpoints/latest.pt`` every ``config.checkpoint_every`` steps (the whole
+training state), and at the end ``checkpoints/policy.pt`` and ``final.json`` (each latent's
+deterministic return on the training task; for SAC the first is R_SAC).
+
+``--resume`` continues a killed run from its latest checkpoint, bit-identically on CPU; a finished
+run is not retrained. Override any config field with ``--config.X=...``, e.g.
+``--config.total_steps=20000 --config.agent.r_sac=-6.4``.
+"""
+
+from __future__ import annotations
+
+import collections
+import csv
+import math
+import os
+import sys
+import time
+
+import numpy as np
+import torch
+from absl import flags
+
+from launchers import common, configs, runs
+from smerl_dmc import checkpoint, evaluation
+from smerl_dmc.loop import EnvironmentLoop
+from smerl_dmc.metrics import CsvLogger
+
+TRAIN_STATE = "launchers.train/1"
+FLAGS = flags.FLAGS
+flags.DEFINE_string("task", None, "task name (tasks.TASKS)")
+flags.DEFINE_string("method", None, "method name: " + ", ".join(configs.ALL_METHODS))
+flags.DEFINE_integer("seed", None, "run seed (every random source derives from it)")
+flags.DEFINE_string("workdir", None, "run directory")
+flags.DEFINE_bool("resume", False, "continue a killed run from its latest checkpoint")
+flags.DEFINE_bool("progress", True, "print a progress line every log interval")
+
+
+def _truncate_metrics(path: str, env_steps: int) -> None:
+    """Drops rows written after the checkpoint a resumed run restarts from."""
+    if not os.path.exists(path):
+        return
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return
+    header, body = rows[0], rows[1:]
+    col = header.index("env_steps")
+    kept = [r for r in body if int(float(r[col])) <= env_steps]
+    text_rows = [header] + kept
+    import io
+
+    buf = io.StringIO()
+    csv.writer(buf).writerows(text_rows)
+    common.atomic_write_text(path, buf.getvalue())
+
+
+class _Tensorboard:
+    def __init__(self, logdir: str, purge_step: int | None):
+        try:
+            from torch.utils.tensorboard import SummaryWriter
+        except ImportError:
+            self.writer = None
+            return
+        self.writer = SummaryWriter(logdir, purge_step=purge_step)
+
+    def episode(self, row: dict) -> None:
+        if self.writer is None:
+            return
+        step = int(row["env_steps"])
+        for key, value in row.items():
+            if isinstance(value, (int, float, bool)) and key not in ("env_steps", "episode"):
+                v = float(value)
+                if not math.isnan(v):
+                    self.writer.add_scalar(f"train/{key}", v, step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def _format_eta(seconds: float) -> str:
+    if not math.isfinite(seconds):
+        return "?"
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else \
+        f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def latent_returns(config, agent, episodes: int) -> list[float]:
+    """Mean deterministic return of each latent on the unperturbed training task."""
+    make_env = runs.eval_env_factory(config, None)
+    out = []
+    for z in range(agent.num_latents):
+        envs = [make_env(0.0, evaluation.episode_seed(int(config.seed), 0, evaluation.TRAIN_PHASE,
+                                                       z, e))
+                for e in range(episodes)]
+        returns, _ = evaluation.rollout_batch(envs, agent, [z] * episodes)
+        out.append(float(np.mean(returns)))
+    return out
+
+
+def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
+    """Trains (or resumes) the run in ``workdir``; returns final.json's content."""
+    torch.set_num_threads(max(1, int(config.agent.get("num_threads", 1)) or 1))
+    if runs.is_finished(workdir):
+        final = runs.read_final(workdir)
+        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
+              file=sys.stderr)
+        return final
+    ckpt_path = runs.latest_checkpoint(workdir)
+    if os.path.exists(ckpt_path) and not resume:
+        raise common.UserError(f"{workdir} has a checkpoint of an unfinished run; pass --resume "
+                               "to continue it, or choose a new workdir")
+    if config.method == "smerl" and config.agent.get("r_sac") is None \
+            and config.agent.get("threshold") is None:
+        raise common.UserError("smerl needs R_SAC: pass --config.agent.r_sac=<return of a "
+                               "trained SAC run> (launchers.reproduce measures it) or "
+                               "--config.agent.threshold=<absolute return threshold>")
+    os.makedirs(os.path.join(workdir, "checkpoints"), exist_ok=True)
+    common.atomic_write_json(runs.config_path(workdir), runs.config_to_json(config))
+
+    env = runs.make_env(config, seed=int(config.seed))
+    try:
+        agent = runs.make_agent(config, env)
+    except ValueError as e:
+        raise common.UserError(str(e)) from None
+    metrics_path = os.path.join(workdir, "metrics.csv")
+    recent = collections.deque(maxlen=10)
+    start_steps = 0
+    loop = EnvironmentLoop(env, agent)
+    if resume and os.path.exists(ckpt_path):
+        try:
+            state = checkpoint.load(ckpt_path)
+            if not isinstance(state, dict) or state.get("kind") != TRAIN_STATE:
+                raise checkpoint.CheckpointError("not a launchers.train checkpoint")
+            loop.load_state_dict(state["loop"])
+        except checkpoint.CheckpointError as e:
+            raise common.UserError(f"{ckpt_path}: {e}") from None
+        recent.extend(state["recent_returns"])
+        start_steps = loop.env_steps
+        _truncate_metrics(metrics_path, start_steps)
+        print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
+    elif os.path.exists(metrics_path):
+        os.unlink(metrics_path)
+    csv_log = CsvLogger(metrics_path)
+    tb = _Tensorboard(os.path.join(workdir, "tb"), purge_step=start_steps or None)
+
+    def on_episode(row):
+        recent.append(row["task_return"])
+        csv_log.write({"row": "episode", **row})
+        tb.episode(row)
+
+    loop.on_episode = on_episode
+    total = int(config.total_steps)
+    log_every, ckpt_every = int(config.log_every), int(config.checkpoint_every)
+    t_int, steps_int = time.perf_counter(), loop.env_steps
+    label = f"{config.task}/{config.method}/s{config.seed}"
+    while loop.env_steps < total:
+        next_log = (loop.env_steps // log_every + 1) * log_every
+        next_ckpt = (loop.env_steps // ckpt_every + 1) * ckpt_every
+        loop.run(min(next_log, next_ckpt, total) - loop.env_steps)
+        now = time.perf_counter()
+        if loop.env_steps % log_every == 0 or loop.env_steps == total:
+            sps = (loop.env_steps - steps_int) / max(now - t_int, 1e-9)
+            mean_ret = float(np.mean(recent)) if recent else float("nan")
+            csv_log.write({"row": "interval", "env_steps": loop.env_steps,
+                           "episode": loop.episodes, "steps_per_second": sps,
+                           "recent_return": mean_ret, "wall_time": loop.wall_time})
+            if progress:
+                eta = (total - loop.env_steps) / max(sps, 1e-9)
+                print(f"[{label}] {loop.env_steps}/{total} ({100 * loop.env_steps / total:.0f}%)"
+                      f"  {sps:.0f} steps/s  return(last {len(recent)}) {mean_ret:.2f}"
+                      f"  eta {_format_eta(eta)}", file=sys.stderr, flush=True)
+            t_int, steps_int = now, loop.env_steps
+        if loop.env_steps % ckpt_every == 0 or loop.env_steps == total:
+            checkpoint.save(ckpt_path, {"kind": TRAIN_STATE, "loop": loop.state_dict(),
+                                        "recent_returns": list(recent)})
+    tb.close()
+    checkpoint.save(runs.policy_checkpoint(workdir), runs.policy_state(agent))
+    returns = latent_returns(config, agent, int(config.r_sac_episodes))
+    final = {"env_steps": loop.env_steps, "episodes": loop.episodes,
+             "latent_returns": returns, "mean_return": float(np.mean(returns)),
+             "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
+             "threshold": getattr(agent, "threshold", None)}
+    common.atomic_write_json(runs.final_path(workdir), final)
+    if progress:
+        print(f"[{label}] done: deterministic return per latent "
+              + ", ".join(f"{r:.2f}" for r in returns), file=sys.stderr)
+    return final
+
+
+def main(argv):
+    if len(argv) > 1:
+        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    if not FLAGS.workdir:
+        raise common.UserError("--workdir is required")
+    workdir = FLAGS.workdir
+    if os.path.exists(runs.config_path(workdir)):
+        saved = common.read_run_config(workdir)
+        for name in ("task", "method", "seed"):
+            given = getattr(FLAGS, name)
+            if given is not None and given != saved[name]:
+                raise common.UserError(f"{workdir} holds a run with {name}={saved[name]!r}, "
+                                       f"not {given!r}")
+        config = runs.config_from_json(saved)
+        if common.CONFIG_OVERRIDES and not runs.is_finished(workdir):
+            config = common.apply_overrides(config, common.CONFIG_OVERRIDES)
+            if runs.config_to_json(config) != saved:
+                raise common.UserError(f"{workdir} was started with another config; "
+                                       "resume it without --config overrides")
+    else:
+        if FLAGS.task is None or FLAGS.method is None:
+            raise common.UserError("--task and --method are required for a new run")
+        import tasks
+
+        common.check_choice("task", FLAGS.task, tasks.TASKS)
+        common.check_choice("method", FLAGS.method, configs.ALL_METHODS)
+        config = configs.get_config(FLAGS.task, FLAGS.method)
+        config.seed = int(FLAGS.seed or 0)
+        config = common.apply_overrides(config, common.CONFIG_OVERRIDES)
+    train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
+
+
+if __name__ == "__main__":
+    common.main_with_errors(main)

@@ -1,0 +1,144 @@
+"""Launchers end to end on tiny nav2d runs: train, evaluate, report, record, resume, bad input."""
+
+import csv
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TINY = {
+    "total_steps": 600, "checkpoint_every": 200, "log_every": 200, "r_sac_episodes": 2,
+    "agent.learning_starts": 100, "agent.batch_size": 32, "eval.n_select": 1, "eval.n_report": 1,
+    "eval.workers": 2,
+}
+TIMING = ("steps_per_second", "wall_time", "recent_return_wall")
+
+
+def launch(module, *args, config=None, check=True, timeout=600):
+    cmd = [sys.executable, "-m", f"launchers.{module}", *args]
+    cmd += [f"--config.{k}={v}" for k, v in (config or {}).items()]
+    env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                          timeout=timeout)
+    if check and proc.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    return proc
+
+
+def read_metrics(path):
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    root = tmp_path_factory.mktemp("runs")
+    wd = str(root / "smerl-s0")
+    launch("train", "--task=nav2d", "--method=smerl", "--seed=0", f"--workdir={wd}",
+           config={**TINY, "agent.r_sac": -10.0})
+    return wd
+
+
+def test_train_writes_run_directory(trained):
+    for name in ("config.json", "metrics.csv", "final.json", "checkpoints/latest.pt",
+                 "checkpoints/policy.pt"):
+        assert os.path.exists(os.path.join(trained, name)), name
+    final = json.load(open(os.path.join(trained, "final.json")))
+    assert final["env_steps"] == 600 and len(final["latent_returns"]) == 5
+    rows = read_metrics(os.path.join(trained, "metrics.csv"))
+    episodes = [r for r in rows if r["row"] == "episode"]
+    intervals = [r for r in rows if r["row"] == "interval"]
+    assert [int(r["env_steps"]) for r in intervals] == [200, 400, 600]
+    assert episodes and all(r["latent"] in {"0", "1", "2", "3", "4"} for r in episodes)
+
+
+def test_finished_run_is_not_retrained(trained):
+    before = os.path.getmtime(os.path.join(trained, "checkpoints", "latest.pt"))
+    proc = launch("train", f"--workdir={trained}", "--resume")
+    assert "already trained" in proc.stderr
+    assert os.path.getmtime(os.path.join(trained, "checkpoints", "latest.pt")) == before
+
+
+def test_evaluate_report_record_chain(trained, tmp_path):
+    launch("evaluate", f"--workdir={trained}", "--perturbation=wall")
+    ev = json.load(open(os.path.join(trained, "eval", "wall.json")))
+    assert len(ev["selected_latent"]) == len(ev["levels"]) > 1
+    assert len(ev["unperturbed_select_means"]) == 5
+    for pl in ev["per_level"]:
+        assert pl["selected_latent"] == int(np.argmax(pl["select_means"]))
+    proc = launch("record", f"--workdir={trained}")
+    rrd = os.path.join(trained, "recordings", "train.rrd")
+    assert os.path.exists(rrd) and f"rerun {rrd}" in proc.stderr
+    out = tmp_path / "report"
+    launch("report", f"--runs={trained}", f"--out={out}")
+    assert (out / "report.md").exists()
+    assert (out / "robustness_nav2d_wall.png").exists()
+    assert (out / "paths_nav2d_smerl-s0.png").exists()
+
+
+def test_resume_after_kill_equals_straight_run(tmp_path):
+    config = {**TINY, "total_steps": 1000, "agent.r_sac": -10.0}
+    straight = str(tmp_path / "straight")
+    launch("train", "--task=nav2d", "--method=smerl", "--seed=3", f"--workdir={straight}",
+           config=config)
+    killed = str(tmp_path / "killed")
+    cmd = [sys.executable, "-m", "launchers.train", "--task=nav2d", "--method=smerl",
+           "--seed=3", f"--workdir={killed}", *[f"--config.{k}={v}" for k, v in config.items()]]
+    env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1",
+               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    ckpt = os.path.join(killed, "checkpoints", "latest.pt")
+    deadline = time.time() + 300
+    while not os.path.exists(ckpt) and proc.poll() is None and time.time() < deadline:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not os.path.exists(os.path.join(killed, "final.json")), "killed too late"
+    # Without --resume the interrupted run is refused; with it, it completes.
+    refused = launch("train", f"--workdir={killed}", check=False)
+    assert refused.returncode == 2 and "--resume" in refused.stderr
+    launch("train", f"--workdir={killed}", "--resume")
+    assert read_metrics(os.path.join(killed, "metrics.csv")) == \
+        read_metrics(os.path.join(straight, "metrics.csv"))
+    a = json.load(open(os.path.join(straight, "final.json")))
+    b = json.load(open(os.path.join(killed, "final.json")))
+    assert a["latent_returns"] == b["latent_returns"]
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--task=moon", "--method=smerl"], "unknown task 'moon'; valid: nav2d"),
+    (["--task=nav2d", "--method=ppo"], "unknown method 'ppo'; valid: sac"),
+    (["--task=nav2d", "--method=sac", "--config.agent.nope=1"], "unknown config key"),
+    (["--task=nav2d", "--method=sac", "--config.total_steps=abc"], "is an int"),
+    (["--task=nav2d", "--method=smerl"], "smerl needs R_SAC"),
+])
+def test_bad_train_flags_fail_cleanly(tmp_path, args, message):
+    wd = tmp_path / "run"
+    proc = launch("train", *args, f"--workdir={wd}", check=False)
+    assert proc.returncode == 2
+    lines = [line for line in proc.stderr.strip().splitlines() if line]
+    assert lines[-1].startswith("error: ") and message in lines[-1], proc.stderr
+    assert not (wd / "final.json").exists() and not (wd / "checkpoints").exists()
+
+
+def test_bad_evaluate_and_report_inputs(tmp_path, trained):
+    proc = launch("evaluate", f"--workdir={tmp_path}/missing", check=False)
+    assert proc.returncode == 2 and "does not exist" in proc.stderr
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "config.json").write_text('{"hello": 1}')
+    proc = launch("evaluate", f"--workdir={foreign}", check=False)
+    assert proc.returncode == 2 and "foreign" in proc.stderr
+    proc = launch("evaluate", f"--workdir={trained}", "--perturbation=obstacle", check=False)
+    assert proc.returncode == 2 and "valid: wall" in proc.stderr
+    proc = launch("report", f"--runs={foreign}", f"--out={tmp_path}/r", check=False)
+    assert proc.returncode == 2 and not (tmp_path / "r").exists()
