@@ -3,11 +3,13 @@
 - ``ComposerEnvironment``: ``composer.Environment`` itself (its ``step``, observation updater and
   ``Physics.step`` wrapper), plus the extra attributes. ``tasks.load(..., backend='composer')``.
 - ``FastEnvironment`` (the default): the same object and the same compiled model, props, task and
-  hooks (``reset`` is composer's own), but ``step`` is a thin loop that calls composer's hook
+  hooks, but ``reset`` and ``step`` are thin loops that call composer's hook
   aggregator directly, steps MuJoCo with the same call sequence as ``Physics.step`` in legacy mode
   (``mj_step2``; ``mj_step`` x (n-1); ``mj_step1``) once per control step instead of once per
   substep, and reads the observations through the same functions the observables wrap, skipping
-  the observation ``Updater``. Timesteps are bit-identical to the composer backend (tested).
+  the observation ``Updater``; ``reset`` makes ``Physics.reset_context``'s calls directly
+  (``mj_resetData``, ``mj_forward`` without actuation, the ``initialize_episode`` hooks, again
+  ``mj_forward`` without actuation). Timesteps are bit-identical to the composer backend (tested).
 
   Where the fast path does not apply it falls back to composer's per-substep loop: when a task,
   entity or extra hook defines ``before_substep``/``after_substep``. Observables other than the
@@ -31,9 +33,10 @@ from dm_control import composer
 from dm_control.composer import environment as composer_environment
 from dm_control.rl import control
 
+_FIRST = dm_env.StepType.FIRST
 _MID = dm_env.StepType.MID
 _LAST = dm_env.StepType.LAST
-_HOOKS = composer_environment.HOOK_NAMES
+_DISABLE_ACTUATION = int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
 
 
 class _CallableFloat(float):
@@ -175,6 +178,7 @@ class FastEnvironment(ComposerEnvironment):
         physics = self._physics
         self._m = physics.model.ptr
         self._d = physics.data.ptr
+        self._opt = self._m.opt
         self._warning_counts = physics.data.warning.number  # a live view, like Physics uses
         self._rk4 = self._m.opt.integrator == mujoco.mjtIntegrator.mjINT_RK4
         self._substep_hooks = self._has_substep_hooks()
@@ -199,6 +203,42 @@ class FastEnvironment(ComposerEnvironment):
             if h.entity_hooks or h.extra_hooks:
                 return True
         return False
+
+    def _reset_attempt(self):
+        """composer's reset without the observation Updater (the fast step does not use it)."""
+        if self._recompile_mjcf_every_episode or self._mjcf_never_compiled:
+            return super()._reset_attempt()  # (not reached: compiled once, see module doc)
+        if self._fixed_initial_state:
+            self._random_state.set_state(self._fixed_random_state)
+        # Physics.reset_context() with direct calls: mj_resetData, forward without actuation
+        # (a PhysicsError here is ignored, as there), the hooks, forward without actuation.
+        mujoco.mj_resetData(self._m, self._d)
+        self._forward_without_actuation(raise_errors=False)
+        self._hooks.initialize_episode(self._physics_proxy, self._random_state)
+        self._forward_without_actuation(raise_errors=True)
+        self._reset_next_step = False
+        return dm_env.TimeStep(_FIRST, None, None, self._observation())
+
+    def _forward_without_actuation(self, raise_errors: bool):
+        m, d, opt = self._m, self._d, self._opt
+        old = opt.disableflags
+        opt.disableflags = old | _DISABLE_ACTUATION
+        counts = self._warning_counts
+        before = counts.tobytes()
+        try:
+            mujoco.mj_forward(m, d)
+        finally:
+            opt.disableflags = old
+        self._physics._dirty = False  # what mjcf.Physics.forward does
+        if raise_errors and counts.tobytes() != before:
+            self._raise_physics_error(before)
+
+    def _raise_physics_error(self, before: bytes):
+        counts = self._warning_counts
+        new = counts > np.frombuffer(before, counts.dtype)
+        names = np.compress(new, list(mujoco.mjtWarning.__members__))
+        raise control.PhysicsError(
+            f"Physics state is invalid. Warning(s) raised: {', '.join(names)}")
 
     def _observation(self):
         physics = self._physics_proxy
@@ -259,10 +299,7 @@ class FastEnvironment(ComposerEnvironment):
                 mujoco.mj_step(m, d, n - 1)
         mujoco.mj_step1(m, d)
         if counts.tobytes() != before:  # counters only grow: changed == a new warning
-            new = counts > np.frombuffer(before, counts.dtype)
-            names = np.compress(new, list(mujoco.mjtWarning.__members__))
-            message = f"Physics state is invalid. Warning(s) raised: {', '.join(names)}"
             if self._raise_exception_on_physics_error:
-                raise control.PhysicsError(message)
+                self._raise_physics_error(before)
             return True
         return False

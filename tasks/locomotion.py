@@ -100,8 +100,8 @@ class LocomotionVelocity(_SuiteRobotTask):
         ok = self._z_lo < z < self._z_hi and abs(pitch) < self._max_pitch
         if ok and self._state_bound is not None:
             qpos, qadr, qvel, dadr = self._state_idx
-            m = max(float(np.max(np.abs(qpos[qadr]))), float(np.max(np.abs(qvel[dadr]))))
-            ok = math.isfinite(m) and m < self._state_bound
+            v = np.concatenate((qpos[qadr], qvel[dadr]))
+            ok = bool(np.abs(v, out=v).max() < self._state_bound)  # False for NaN too
         return ok
 
     def reward_and_termination(self):

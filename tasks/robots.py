@@ -130,6 +130,11 @@ class SuiteRobot(composer.Entity):
     def observation_functions(self):
         return {"qpos": self.observe_qpos, "qvel": self.observe_qvel}
 
+    def observation_indices(self):
+        """{name: (mjData field, indices)} behind each observation (qvel is also clipped)."""
+        c = self._cache
+        return {"qpos": ("qpos", c["qpos_obs"].copy()), "qvel": ("qvel", c["qvel_obs"].copy())}
+
     @property
     def mjcf_model(self):
         return self._mjcf_root
@@ -183,6 +188,13 @@ class SuiteRobot(composer.Entity):
             "qposadr": np.asarray(qposadr, dtype=np.intp),
             "dofadr": np.asarray(dofadr, dtype=np.intp),
         }
+        ids = [int(physics.bind(j).element_id) for j in self._joints]
+        limited = np.flatnonzero(physics.model.jnt_limited[ids])
+        ranges = physics.model.jnt_range[ids]
+        self._cache.update(
+            qpos0=physics.model.qpos0[self._cache["qposadr"]].copy(),
+            limited=limited, range_lo=ranges[limited, 0].copy(),
+            range_hi=ranges[limited, 1].copy())
 
     # -- state readers (valid after compile; cheap: cached views on mjData) ------------------
     def observe_qpos(self, physics):
@@ -225,7 +237,7 @@ class SuiteRobot(composer.Entity):
         spec = self._spec
         c = self._cache
         nq = len(self._joints)
-        qpos = physics.model.qpos0[c["qposadr"]].copy()
+        qpos = c["qpos0"].copy()
         if spec.init_qpos_noise:
             qpos += random_state.uniform(-spec.init_qpos_noise, spec.init_qpos_noise, size=nq)
         if spec.init_qvel_gaussian:
@@ -234,11 +246,9 @@ class SuiteRobot(composer.Entity):
             qvel = random_state.uniform(-spec.init_qvel_noise, spec.init_qvel_noise, size=nq)
         else:
             qvel = np.zeros(nq)
-        limited = physics.model.jnt_limited[[int(physics.bind(j).element_id)
-                                             for j in self._joints]].astype(bool)
-        if limited.any():
-            ranges = physics.bind(self._joints).range
-            qpos[limited] = np.clip(qpos[limited], ranges[limited, 0], ranges[limited, 1])
+        limited = c["limited"]
+        if limited.size:
+            qpos[limited] = np.clip(qpos[limited], c["range_lo"], c["range_hi"])
         c["qpos"][c["qposadr"]] = qpos
         c["qvel"][c["dofadr"]] = qvel
 
@@ -295,6 +305,9 @@ class PointRobot(composer.Entity):
 
     def observation_functions(self):
         return {"position": self.observe_position}
+
+    def observation_indices(self):
+        return {"position": ("qpos", self._cache["adr"].copy())}
 
     @property
     def mjcf_model(self):

@@ -1,0 +1,127 @@
+"""Environment throughput: composer backend vs fast backend vs a raw MuJoCo frame-skip loop.
+
+    MUJOCO_GL=disable python benchmarks/env_throughput.py [--steps 20000] [--repeats 3]
+        [--tasks nav2d,cheetah_goal,...] [--perturbation force --level 500]
+
+For every task, on the same compiled model (the one ``tasks.load`` builds), it times
+``env.step`` with pre-generated uniform random actions for
+
+- ``composer``: ``tasks.load(..., backend='composer')`` (composer.Environment's step),
+- ``fast``: ``tasks.load(...)`` (the default backend),
+- ``raw``: a bare loop on a fresh ``MjData`` of the same ``MjModel``: write ctrl, ``mj_step(m, d,
+  n_substeps)``, copy the observation arrays; it resets (``mj_resetData`` + ``mj_forward``) at
+  the same steps where the fast run's episodes ended, so both do the same number of resets.
+
+and prints steps/s and the slow-down factors ``composer/raw`` and ``fast/raw`` (time per step
+relative to the raw loop; 1.0 = as fast as raw). Each figure is the best of ``--repeats``
+interleaved runs (the machine may be shared). Nothing is asserted: speed is not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+# `make bench` installs the package (pip install -e .); also run from a plain checkout
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import mujoco  # noqa: E402
+import numpy as np  # noqa: E402
+
+import tasks  # noqa: E402
+
+
+def _actions(env, steps, seed=0):
+    spec = env.action_spec()
+    return np.random.RandomState(seed).uniform(spec.minimum, spec.maximum, (steps, *spec.shape))
+
+
+def time_env(env, actions):
+    """Seconds for len(actions) env.step calls (after one reset), and the steps that ended."""
+    env.reset()
+    step = env.step
+    ends = []
+    t0 = time.perf_counter()
+    for i, a in enumerate(actions):
+        if step(a).step_type == 2:  # LAST
+            ends.append(i)
+    return time.perf_counter() - t0, ends
+
+
+def time_raw(env, actions, ends):
+    """A Gym-style frame-skip loop on the env's compiled model (fresh MjData)."""
+    m = env.physics.model.ptr
+    d = mujoco.MjData(m)
+    n = env._n_sub_steps
+    # the same observation entries the task returns
+    fields = env.task.robot.observation_indices().values()
+    arrays = [(getattr(d, field), idx) for field, idx in fields]
+    ctrl = d.ctrl
+    ends = set(ends)
+    mujoco.mj_forward(m, d)
+    t0 = time.perf_counter()
+    for i, a in enumerate(actions):
+        ctrl[:] = a
+        mujoco.mj_step(m, d, n)
+        obs = [arr[idx] for arr, idx in arrays]
+        if i in ends:
+            mujoco.mj_resetData(m, d)
+            mujoco.mj_forward(m, d)
+    del obs
+    return time.perf_counter() - t0
+
+
+def bench(name, steps, repeats, perturbation=None, level=0.0, **options):
+    envs = {b: tasks.load(name, perturbation=perturbation, level=level, seed=0, backend=b,
+                          **options) for b in ("composer", "fast")}
+    actions = _actions(envs["fast"], steps)
+    best = {"composer": np.inf, "fast": np.inf, "raw": np.inf}
+    ends = None
+    for _ in range(repeats):
+        for backend, env in envs.items():
+            t, e = time_env(env, actions)
+            best[backend] = min(best[backend], t)
+            if backend == "fast":
+                ends = e
+        best["raw"] = min(best["raw"], time_raw(envs["fast"], actions, ends))
+    sps = {k: steps / v for k, v in best.items()}
+    return sps, len(ends)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--steps", type=int, default=20000)
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--tasks", default=",".join(tasks.TASKS))
+    parser.add_argument("--perturbation", default=None)
+    parser.add_argument("--level", type=float, default=None)
+    args = parser.parse_args(argv)
+    print(f"# env throughput: {args.steps} steps x best of {args.repeats}, uniform random "
+          f"actions; {platform.processor() or platform.machine()}, mujoco {mujoco.__version__}")
+    if args.perturbation:
+        print(f"# perturbation: {args.perturbation}, level {args.level}")
+    header = (f"{'task':<17} {'substeps':>8} {'composer/s':>11} {'fast/s':>9} {'raw/s':>9} "
+              f"{'composer/raw':>13} {'fast/raw':>9} {'episodes':>9}")
+    print(header)
+    print("-" * len(header))
+    for name in args.tasks.split(","):
+        pert = args.perturbation
+        if pert is not None and pert not in tasks.PERTURBATIONS[name]:
+            continue
+        level = 0.0
+        if pert is not None:
+            grid = tasks.levels(name, pert)
+            level = args.level if args.level is not None else float(grid[len(grid) // 2])
+        sps, episodes = bench(name, args.steps, args.repeats, pert, level)
+        env = tasks.load(name, seed=0)
+        print(f"{name:<17} {env._n_sub_steps:>8d} {sps['composer']:>11,.0f} {sps['fast']:>9,.0f} "
+              f"{sps['raw']:>9,.0f} {sps['raw'] / sps['composer']:>12.2f}x "
+              f"{sps['raw'] / sps['fast']:>8.2f}x {episodes:>9d}")
+
+
+if __name__ == "__main__":
+    main()
