@@ -416,9 +416,11 @@ def _ray_command(argv: list[str], log: str, env_overlay: dict) -> tuple[int, flo
     env = dict(os.environ)
     env.update(env_overlay)
     os.makedirs(os.path.dirname(log), exist_ok=True)
-    wrapper = argv[:]
-    wrapper[3] = str(os.getpid())  # [python, -c, code, parent pid, command...]
-    wrapper[0] = sys.executable if not os.path.exists(wrapper[0]) else wrapper[0]
+    wrapper = argv[:]  # [python, -c, code, parent pid, python, -m, launchers.X, ...]
+    wrapper[3] = str(os.getpid())
+    for i in (0, 4):  # the driver's interpreter, or this node's when its path differs
+        if not os.path.exists(wrapper[i]):
+            wrapper[i] = sys.executable
     t0 = time.perf_counter()
     with open(log, "a") as f:
         proc = subprocess.Popen(wrapper, stdout=f, stderr=subprocess.STDOUT, env=env)
