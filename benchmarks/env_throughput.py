@@ -1,6 +1,6 @@
 """Environment throughput: composer backend vs fast backend vs a raw MuJoCo frame-skip loop.
 
-    MUJOCO_GL=disable python benchmarks/env_throughput.py [--steps 20000] [--repeats 3]
+    MUJOCO_GL=disable python benchmarks/env_throughput.py [--steps 2000] [--repeats 15]
         [--tasks nav2d,cheetah_goal,...] [--perturbation force --level 500]
 
 For every task, on the same compiled model (the one ``tasks.load`` builds), it times
@@ -14,7 +14,8 @@ For every task, on the same compiled model (the one ``tasks.load`` builds), it t
 
 and prints steps/s and the slow-down factors ``composer/raw`` and ``fast/raw`` (time per step
 relative to the raw loop; 1.0 = as fast as raw). Each figure is the best of ``--repeats``
-interleaved runs (the machine may be shared). Nothing is asserted: speed is not a test.
+interleaved bursts of ``--steps`` steps (short interleaved bursts and the minimum make the
+figures robust to a shared, busy machine). Nothing is asserted: speed is not a test.
 """
 
 from __future__ import annotations
@@ -78,34 +79,36 @@ def time_raw(env, actions, ends):
 def bench(name, steps, repeats, perturbation=None, level=0.0, **options):
     envs = {b: tasks.load(name, perturbation=perturbation, level=level, seed=0, backend=b,
                           **options) for b in ("composer", "fast")}
-    actions = _actions(envs["fast"], steps)
     best = {"composer": np.inf, "fast": np.inf, "raw": np.inf}
-    ends = None
-    for _ in range(repeats):
-        for backend, env in envs.items():
-            t, e = time_env(env, actions)
-            best[backend] = min(best[backend], t)
-            if backend == "fast":
-                ends = e
-        best["raw"] = min(best["raw"], time_raw(envs["fast"], actions, ends))
+    episodes = 0
+    for r in range(repeats):
+        actions = _actions(envs["fast"], steps, seed=r)
+        t_fast, ends = time_env(envs["fast"], actions)
+        t_comp, _ = time_env(envs["composer"], actions)
+        t_raw = time_raw(envs["fast"], actions, ends)
+        best["fast"] = min(best["fast"], t_fast)
+        best["composer"] = min(best["composer"], t_comp)
+        best["raw"] = min(best["raw"], t_raw)
+        episodes += len(ends)
     sps = {k: steps / v for k, v in best.items()}
-    return sps, len(ends)
+    return sps, episodes / (repeats * steps) * 1000
 
 
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--steps", type=int, default=20000)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--steps", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=15)
     parser.add_argument("--tasks", default=",".join(tasks.TASKS))
     parser.add_argument("--perturbation", default=None)
     parser.add_argument("--level", type=float, default=None)
     args = parser.parse_args(argv)
-    print(f"# env throughput: {args.steps} steps x best of {args.repeats}, uniform random "
-          f"actions; {platform.processor() or platform.machine()}, mujoco {mujoco.__version__}")
+    print(f"# env throughput: best of {args.repeats} bursts of {args.steps} steps, uniform "
+          f"random actions; {platform.processor() or platform.machine()}, "
+          f"mujoco {mujoco.__version__}; ends/1k: episodes ended per 1000 steps")
     if args.perturbation:
         print(f"# perturbation: {args.perturbation}, level {args.level}")
     header = (f"{'task':<17} {'substeps':>8} {'composer/s':>11} {'fast/s':>9} {'raw/s':>9} "
-              f"{'composer/raw':>13} {'fast/raw':>9} {'episodes':>9}")
+              f"{'composer/raw':>13} {'fast/raw':>9} {'ends/1k':>8}")
     print(header)
     print("-" * len(header))
     for name in args.tasks.split(","):
@@ -120,7 +123,7 @@ def main(argv=None):
         env = tasks.load(name, seed=0)
         print(f"{name:<17} {env._n_sub_steps:>8d} {sps['composer']:>11,.0f} {sps['fast']:>9,.0f} "
               f"{sps['raw']:>9,.0f} {sps['raw'] / sps['composer']:>12.2f}x "
-              f"{sps['raw'] / sps['fast']:>8.2f}x {episodes:>9d}")
+              f"{sps['raw'] / sps['fast']:>8.2f}x {episodes:>8.1f}")
 
 
 if __name__ == "__main__":

@@ -3,22 +3,28 @@
     MUJOCO_GL=disable python -m tasks.calibration            # both tables (needs gymnasium)
 
 Force calibration. The official force perturbation pushes dof 4 of the Gym models with
-``-level`` during control steps 10..15. For each robot this script runs, from rest and with zero
-control, at SMERL's control dt:
+``-level`` during control steps 10..15. For each robot this script runs, with zero control, at
+SMERL's control dt, from rest (qpos0, limited joints clipped into range, zero velocity):
 
 - the Gym model (gymnasium's ``half_cheetah.xml``, ``walker2d.xml``, ``hopper.xml``, the models
   of the official code, with its frame skip 5), force ``-level`` on dof 4 in steps 10..15;
-- the dm model in this package's task, force ``sign * scale * level`` on the named joint in the
-  same steps,
+- the dm model compiled by this package's task, force ``sign * scale * level`` on the named
+  joint in the same steps,
 
-and compares the change of that joint's angle at the end of the window against the unforced run.
+and compares the change of that joint's angle at the end of the window (step 15) against the
+unforced run. Two protocols: ``air`` (gravity off, lifted 1 m, nothing touches: the joint's own
+response to the push, set by inertia, armature, damping and limits) is the calibration;
+``ground`` (on the floor, gravity on) is reported for context: there the response also depends
+on how each robot lands and falls (the dm hopper starts 6 cm above the floor and lands during
+the window; walker and hopper fall under zero control).
+
 The fitted scale is the one (grid 0.01) that minimises the squared log-ratio of the angle
 changes' magnitudes over the lowest ``FIT_LEVELS`` levels of the grid. Higher levels press the
 joint into its limit, and there the response measures the limits (Gym's are softer), not the
-push: for the cheetah no scale matches both ends (dm/Gym ratio 0.95..1.04 at levels 100..500
-with scale 1, falling to 0.68 at 1900, and still 0.82 at 1900 with scale 2, which makes level
-100 1.5x too strong). The sign is chosen so that the push bends the joint the same way
-(flexion) as in the official code (the dm hopper's knee axis is flipped).
+push: for the cheetah no scale matches both ends (dm/Gym ratio 1.0 at level 100 with scale 1,
+0.69 at 1900; a scale of 2 would still give only 0.82 at 1900 and make level 100 1.5x too
+strong). The sign is chosen so that the push bends the joint the same way (flexion) as in the
+official code (the dm hopper's knee axis is flipped: +y, range 5..150 deg).
 
 Healthy thresholds. For walker and hopper: torso height and pitch just after reset (standing)
 and after 3 s of zero control (fallen), and the task's ``healthy()`` in both states.

@@ -33,6 +33,15 @@ DM_HOPPER_STANDING_Z = 1.0  # torso body pos in dm_control/suite/hopper.xml
 HOPPER_MIN_Z = 0.7 * DM_HOPPER_STANDING_Z / GYM_HOPPER_STANDING_Z  # 0.56
 
 
+def _view(array: np.ndarray, index) -> callable:
+    """A reader for array[index]: a live slice view when the indices are contiguous."""
+    index = np.asarray(index, np.intp)
+    if index.size and np.array_equal(index, np.arange(index[0], index[0] + index.size)):
+        view = array[index[0]:index[0] + index.size]
+        return lambda: view
+    return lambda: array[index]
+
+
 class _SuiteRobotTask(SmerlTask):
     def __init__(self, spec: RobotSpec, max_episode_steps: int):
         arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION[spec.name])
@@ -81,7 +90,7 @@ class LocomotionVelocity(_SuiteRobotTask):
         self._max_velocity = float(max_velocity)
         self._alive_bonus = float(alive_bonus)
         self._ctrl_cost = float(ctrl_cost)
-        self._state_idx = None
+        self._state_views = None
 
     def after_compile(self, physics, random_state):
         super().after_compile(physics, random_state)
@@ -90,8 +99,7 @@ class LocomotionVelocity(_SuiteRobotTask):
         qadr = [int(physics.bind(j).qposadr) for j in robot.joints if j.name not in roots]
         dadr = [int(physics.bind(j).dofadr) for j in robot.joints]
         data = physics.data.ptr
-        self._state_idx = (data.qpos, np.asarray(qadr, np.intp), data.qvel,
-                           np.asarray(dadr, np.intp))
+        self._state_views = (_view(data.qpos, qadr), _view(data.qvel, dadr))
 
     def healthy(self) -> bool:
         robot = self._robot
@@ -99,9 +107,10 @@ class LocomotionVelocity(_SuiteRobotTask):
         pitch = robot.pitch()
         ok = self._z_lo < z < self._z_hi and abs(pitch) < self._max_pitch
         if ok and self._state_bound is not None:
-            qpos, qadr, qvel, dadr = self._state_idx
-            v = np.concatenate((qpos[qadr], qvel[dadr]))
-            ok = bool(np.abs(v, out=v).max() < self._state_bound)  # False for NaN too
+            bound = self._state_bound
+            q, v = self._state_views
+            # max(|.|) < bound is False for NaN too
+            ok = bool(np.abs(q()).max() < bound) and bool(np.abs(v()).max() < bound)
         return ok
 
     def reward_and_termination(self):

@@ -248,7 +248,7 @@ class SuiteRobot(composer.Entity):
             qvel = np.zeros(nq)
         limited = c["limited"]
         if limited.size:
-            qpos[limited] = np.clip(qpos[limited], c["range_lo"], c["range_hi"])
+            qpos[limited] = np.minimum(np.maximum(qpos[limited], c["range_lo"]), c["range_hi"])
         c["qpos"][c["qposadr"]] = qpos
         c["qvel"][c["dofadr"]] = qvel
 

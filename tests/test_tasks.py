@@ -334,6 +334,13 @@ def test_healthy_thresholds_on_dm_models():
         env.physics.data.ctrl[:] = 0.0
         env.physics.step(int(round(3.0 / env.physics.timestep())))  # 3 s: lying on the floor
         assert not env.task.healthy()
+    # hopper: the official state bound (finite, |qpos[2:]|, |qvel| < 100)
+    env = tasks.load("hopper_velocity", seed=0)
+    env.reset()
+    qvel = env.physics.data.qvel
+    for value, healthy in ((99.0, True), (101.0, False), (np.nan, False), (-np.inf, False)):
+        qvel[4] = value
+        assert env.task.healthy() == healthy, value
 
 
 def test_velocity_reward_and_measurements():
