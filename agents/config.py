@@ -65,8 +65,9 @@ class DiversityConfig:
     learning_starts: int = 1000     # completed-episode transitions stored before updates begin
     # --- replay -----------------------------------------------------------------------------
     max_episode_steps: int = 1000   # the environment's episode length (sizes the buffer)
-    buffer_episodes: int = 1000     # capacity = buffer_episodes * max_episode_steps ...
-    buffer_size: int | None = None  # ... unless given here, in transitions
+    buffer_episodes: int = 1000     # FIFO over the latest 1000 episodes (paper: "size 10^3"),
+    buffer_size: int | None = None  # stored in buffer_episodes * max_episode_steps transitions
+    #                                 unless buffer_size (transitions) is given
     # --- observations -----------------------------------------------------------------------
     observation_keys: tuple[str, ...] | None = None    # policy/critic input; None: all, spec order
     discriminator_keys: tuple[str, ...] | None = None  # discriminator input; None: policy's keys

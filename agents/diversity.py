@@ -168,7 +168,7 @@ class DiversityAgent:
 
         # ---- replay and per-step scratch ----------------------------------------------------
         self.buffer = ReplayBuffer(cfg.buffer_capacity(), self.observation_size, a,
-                                   device=self.device)
+                                   max_episodes=cfg.buffer_episodes, device=self.device)
         self._act_in = np.zeros((1, d + k), dtype=np.float32)    # [obs | onehot(z)] for acting
         self._act_in_t = torch.from_numpy(self._act_in)
         self._nan = torch.tensor(float("nan"), device=self.device)

@@ -9,6 +9,11 @@ one transition, at most ``capacity`` ids are alive at once, so the table never c
 reused by a later episode therefore never reports an earlier episode's rewards (the official
 code's "stale reward" quirk cannot happen here).
 
+``max_episodes`` (optional) additionally keeps only the most recent ``max_episodes`` completed
+episodes sampleable: the paper's and the official code's "replay buffer size 10^3" counts
+*episodes* (FIFO), which for short episodes (nav2d reaches its goal in ~4 steps) is a far smaller,
+fresher buffer than 10^3 x max_episode_steps transitions.
+
 Sampling is uniform over the stored transitions of **completed** episodes: the transitions of the
 running episode wait until it ends (as in the official code, which pushes a path only when it is
 finished), so every sampled transition knows its episode's final return. The completed
@@ -45,10 +50,13 @@ class ReplayBuffer:
     """Preallocated transition buffer (see module docstring)."""
 
     def __init__(self, capacity: int, obs_dim: int, action_dim: int, *,
-                 device: str | torch.device = "cpu"):
+                 max_episodes: int | None = None, device: str | torch.device = "cpu"):
         if capacity <= 0:
             raise ValueError(f"replay capacity must be positive, got {capacity}")
+        if max_episodes is not None and max_episodes <= 0:
+            raise ValueError(f"max_episodes must be positive, got {max_episodes}")
         self.capacity = int(capacity)
+        self.max_episodes = None if max_episodes is None else int(max_episodes)
         self.obs_dim = int(obs_dim)
         self.action_dim = int(action_dim)
         self.device = torch.device(device)
@@ -67,6 +75,8 @@ class ReplayBuffer:
         self.episode = torch.zeros(self.capacity, dtype=torch.int64, device=self.device)
         self.episode_return = torch.zeros(self.capacity, dtype=torch.float64, device=self.device)
         self.episode_complete = torch.zeros(self.capacity, dtype=torch.bool, device=self.device)
+        # total_added at each episode's first transition (by episode % capacity), for max_episodes
+        self.episode_start = np.zeros(self.capacity, dtype=np.int64)
         # CPU: write rows straight into the tensors' memory; other devices: stage, then copy.
         self._row = np.zeros(self.row_width, dtype=np.float32)
         self._row_t = torch.from_numpy(self._row)
@@ -94,9 +104,19 @@ class ReplayBuffer:
         return min(self.total_added, self.capacity)
 
     @property
+    def _oldest(self) -> int:
+        """Index (in ``total_added`` counts) of the oldest sampleable transition."""
+        oldest = max(0, self.total_added - self.capacity)
+        if self.max_episodes is not None and self.num_episodes > self.max_episodes:
+            first_kept = self.num_episodes - self.max_episodes
+            oldest = max(oldest, int(self.episode_start[first_kept % self.capacity]))
+        return oldest
+
+    @property
     def num_sampleable(self) -> int:
-        """Stored transitions of completed episodes (what ``sample`` draws from)."""
-        return max(0, self.size - self.running_length)
+        """Stored transitions of the (at most ``max_episodes`` latest) completed episodes: what
+        ``sample`` draws from."""
+        return max(0, self.total_added - self.running_length - self._oldest)
 
     @property
     def current_episode(self) -> int:
@@ -130,6 +150,7 @@ class ReplayBuffer:
             slot = ep % self.capacity
             self.episode_return[slot] = 0.0
             self.episode_complete[slot] = False
+            self.episode_start[slot] = self.total_added
         self.total_added += 1
         self.running_length += 1
         self.running_return += float(reward)
@@ -162,7 +183,8 @@ class ReplayBuffer:
 
     def sample_indices(self, batch_size: int, generator: torch.Generator | None = None
                        ) -> torch.Tensor:
-        """Uniform slots among completed episodes' transitions."""
+        """Uniform slots among the sampleable transitions (completed episodes, newest
+        ``max_episodes``)."""
         n = self.num_sampleable
         if n <= 0:
             raise RuntimeError("replay buffer holds no transition of a completed episode yet")
@@ -203,6 +225,8 @@ class ReplayBuffer:
             "episode": self.episode[:n].cpu().clone(),
             "episode_return": self.episode_return[:n_ep].cpu().clone(),
             "episode_complete": self.episode_complete[:n_ep].cpu().clone(),
+            "episode_start": torch.from_numpy(self.episode_start[:n_ep].copy()),
+            "max_episodes": self.max_episodes,
             "total_added": self.total_added,
             "num_episodes": self.num_episodes,
             "running_length": self.running_length,
@@ -210,8 +234,8 @@ class ReplayBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("capacity", "obs_dim", "action_dim"):
-            if int(state[key]) != getattr(self, key):
+        for key in ("capacity", "obs_dim", "action_dim", "max_episodes"):
+            if state[key] != getattr(self, key):
                 raise ValueError(f"replay buffer {key} differs: checkpoint {state[key]}, "
                                  f"buffer {getattr(self, key)}")
         n, n_ep = state["data"].shape[0], state["episode_return"].shape[0]
@@ -225,6 +249,8 @@ class ReplayBuffer:
         self.episode[:n].copy_(state["episode"])
         self.episode_return[:n_ep].copy_(state["episode_return"])
         self.episode_complete[:n_ep].copy_(state["episode_complete"])
+        self.episode_start[:] = 0
+        self.episode_start[:n_ep] = state["episode_start"].numpy()
         self.total_added = int(state["total_added"])
         self.num_episodes = int(state["num_episodes"])
         self.running_length = int(state["running_length"])

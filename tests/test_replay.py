@@ -130,3 +130,27 @@ def test_state_dict_of_partly_filled_buffer_is_small():
 def test_invalid_capacity():
     with pytest.raises(ValueError):
         ReplayBuffer(0, 2, 1)
+
+
+def test_max_episodes_keeps_only_the_latest_episodes_sampleable():
+    """The paper's buffer size counts episodes: with max_episodes=2 only the two newest
+    completed episodes are sampled, however few transitions they hold."""
+    buf = ReplayBuffer(100, 2, 1, max_episodes=2)
+    _fill(buf, [[1.0] * 5, [2.0] * 4, [3.0] * 2, [4.0] * 3])
+    assert buf.size == 14 and buf.num_sampleable == 5
+    for _ in range(2):  # running episode 4
+        buf.add(np.zeros(2), np.zeros(1), 0.0, 1.0, np.zeros(2), 0)
+    assert buf.num_sampleable == 5
+    s = buf.sample(2000, torch.Generator().manual_seed(0))
+    assert set(s.episode.tolist()) == {2, 3}
+    buf.end_episode()
+    assert set(buf.sample(2000, torch.Generator().manual_seed(0)).episode.tolist()) == {3, 4}
+    other = ReplayBuffer(100, 2, 1, max_episodes=2)
+    other.load_state_dict(buf.state_dict())
+    assert other.num_sampleable == buf.num_sampleable == 5
+    with pytest.raises(ValueError, match="max_episodes"):
+        ReplayBuffer(100, 2, 1, max_episodes=3).load_state_dict(buf.state_dict())
+    # the transition capacity still binds when it is the smaller limit
+    small = ReplayBuffer(6, 2, 1, max_episodes=100)
+    _fill(small, [[1.0] * 4, [1.0] * 4])
+    assert small.num_sampleable == 6
