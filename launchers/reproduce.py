@@ -107,7 +107,8 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     r_sac = float(sac_final["latent_returns"][0])
     eps = configs.get_config(task, "smerl").agent.eps_fraction
     common.atomic_write_json(os.path.join(root, "r_sac.json"), {
-        "r_sac": r_sac, "eps_fraction": eps, "threshold": r_sac - eps * abs(r_sac),
+        "task": task, "r_sac": r_sac, "eps_fraction": eps,
+        "threshold": r_sac - eps * abs(r_sac),
         "episodes": int(configs.get_config(task, "sac").r_sac_episodes)})
     print(f"R_SAC = {r_sac:.3f}; SMERL threshold = {r_sac - eps * abs(r_sac):.3f}",
           file=sys.stderr)

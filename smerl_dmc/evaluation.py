@@ -47,6 +47,35 @@ def episode_seed(base_seed: int, level_index: int, phase: int, latent: int, epis
     return int(seq.generate_state(1, dtype=np.uint32)[0])
 
 
+class EnvCache:
+    """Builds ``make_env(level, seed)`` environments, reusing built ones when they can be reseeded.
+
+    An environment with a ``reseed(seed)`` method (every ``tasks.load`` environment) is reused
+    for later episodes at the same level: ``reseed`` gives it exactly the state a fresh
+    ``make_env(level, seed)`` would have, so results do not depend on the cache, but the cost of
+    building (compiling) a MuJoCo model per episode is paid once per slot instead.
+    """
+
+    def __init__(self, make_env: Callable[[float, int], dm_env.Environment]):
+        self.make_env = make_env
+        self._free: dict[float, list] = {}
+
+    def get(self, level: float, seeds: Sequence[int]) -> list:
+        pool = self._free.setdefault(float(level), [])
+        envs = []
+        for s in seeds:
+            if pool and hasattr(pool[-1], "reseed"):
+                env = pool.pop()
+                env.reseed(int(s))
+            else:
+                env = self.make_env(level, int(s))
+            envs.append(env)
+        return envs
+
+    def release(self, level: float, envs: Sequence) -> None:
+        self._free.setdefault(float(level), []).extend(envs)
+
+
 def rollout_batch(
     envs: Sequence[dm_env.Environment],
     policy: Any,
@@ -83,6 +112,17 @@ def rollout_batch(
     return returns, lengths
 
 
+def _rollouts(cache, level, policy, latents, seeds, max_batch):
+    returns, lengths = [], []
+    for i in range(0, len(seeds), max_batch):
+        envs = cache.get(level, seeds[i:i + max_batch])
+        r, n = rollout_batch(envs, policy, latents[i:i + max_batch])
+        cache.release(level, envs)
+        returns.append(r)
+        lengths.append(n)
+    return np.concatenate(returns), np.concatenate(lengths)
+
+
 def evaluate_level(
     make_env: Callable[[float, int], dm_env.Environment],
     policy: Any,
@@ -93,8 +133,15 @@ def evaluate_level(
     n_report: int = 5,
     seed: int = 0,
     latents: Sequence[int] | None = None,
+    cache: EnvCache | None = None,
+    max_batch: int = 8,
 ) -> dict:
-    """Selection then reporting at one perturbation level. Returns a JSON-ready dict."""
+    """Selection then reporting at one perturbation level. Returns a JSON-ready dict.
+
+    Episodes run in lock-step batches of at most ``max_batch`` environments, which are reused
+    (reseeded) batch after batch when they support it (see ``EnvCache``).
+    """
+    cache = cache or EnvCache(make_env)
     if n_select < 1 or n_report < 1:
         raise ValueError(f"n_select and n_report must be >= 1, got {n_select}, {n_report}")
     latent_ids = list(range(policy.num_latents)) if latents is None else [int(z) for z in latents]
@@ -102,8 +149,8 @@ def evaluate_level(
     sel_latents = [z for z in latent_ids for _ in range(n_select)]
     sel_seeds = [episode_seed(seed, level_index, SELECT_PHASE, z, e)
                  for z in latent_ids for e in range(n_select)]
-    envs = [make_env(level, s) for s in sel_seeds]
-    sel_returns, sel_lengths = rollout_batch(envs, policy, sel_latents)
+    sel_returns, sel_lengths = _rollouts(cache, level, policy, sel_latents, sel_seeds,
+                                         max_batch)
     per_latent = sel_returns.reshape(len(latent_ids), n_select)
     means = per_latent.mean(axis=1)
     best = int(np.argmax(means))
@@ -111,8 +158,8 @@ def evaluate_level(
     # Reporting: fresh episodes (seeds from the report phase) of the selected latent.
     rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
                  for e in range(n_report)]
-    envs = [make_env(level, s) for s in rep_seeds]
-    rep_returns, rep_lengths = rollout_batch(envs, policy, [selected] * n_report)
+    rep_returns, rep_lengths = _rollouts(cache, level, policy, [selected] * n_report,
+                                         rep_seeds, max_batch)
     return {
         "level": float(level),
         "latents": latent_ids,

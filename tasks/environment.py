@@ -94,6 +94,13 @@ class _Extras:
         state.update(self._task.get_state())
         return state
 
+    def reseed(self, seed: int) -> None:
+        """Makes the next episode exactly the one a fresh ``tasks.load(..., seed=seed)`` env
+        would run first (the RNG is re-initialised and a reset is forced). Evaluation reuses
+        built environments this way instead of compiling a model per episode."""
+        self._random_state.seed(int(seed))
+        self._reset_next_step = True
+
     def _fingerprint(self) -> np.ndarray:
         """Which environment a state belongs to: task/perturbation name and model sizes."""
         m = self._physics.model.ptr

@@ -121,3 +121,27 @@ def test_bad_arguments():
         evaluation.evaluate_perturbation(ScriptedEnv, [0.0])
     with pytest.raises(ValueError, match="n_select"):
         evaluation.evaluate_level(ScriptedEnv, LatentEchoPolicy(), 0.0, 0, n_select=0)
+
+
+class ReseedableEnv(ScriptedEnv):
+    built = 0
+
+    def __init__(self, level, seed):
+        super().__init__(level, seed)
+        ReseedableEnv.built += 1
+
+    def reseed(self, seed):
+        self.seed = seed
+        self._noise = np.random.default_rng(seed).normal(0, 0.01)
+        self._t = 0
+
+
+def test_reused_reseeded_envs_give_the_same_result_with_fewer_builds():
+    levels = [0.0, 1.0]
+    fresh = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=LatentEchoPolicy(),
+                                             seed=5)
+    ReseedableEnv.built = 0
+    reused = evaluation.evaluate_perturbation(ReseedableEnv, levels, policy=LatentEchoPolicy(),
+                                              seed=5)
+    assert reused["per_level"] == fresh["per_level"]
+    assert ReseedableEnv.built == 2 * 8  # one batch of max_batch=8 envs per level, reused
