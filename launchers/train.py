@@ -92,15 +92,12 @@ def _format_eta(seconds: float) -> str:
 
 def latent_returns(config, agent, episodes: int) -> list[float]:
     """Mean deterministic return of each latent on the unperturbed training task."""
-    make_env = runs.eval_env_factory(config, None)
-    out = []
-    for z in range(agent.num_latents):
-        envs = [make_env(0.0, evaluation.episode_seed(int(config.seed), 0, evaluation.TRAIN_PHASE,
-                                                       z, e))
-                for e in range(episodes)]
-        returns, _ = evaluation.rollout_batch(envs, agent, [z] * episodes)
-        out.append(float(np.mean(returns)))
-    return out
+    cache = evaluation.EnvCache(runs.eval_env_factory(config, None))
+    latents = [z for z in range(agent.num_latents) for _ in range(episodes)]
+    seeds = [evaluation.episode_seed(int(config.seed), 0, evaluation.TRAIN_PHASE, z, e)
+             for z in range(agent.num_latents) for e in range(episodes)]
+    returns, _ = evaluation.run_episodes(cache, 0.0, agent, latents, seeds)
+    return [float(r) for r in returns.reshape(agent.num_latents, episodes).mean(axis=1)]
 
 
 def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:

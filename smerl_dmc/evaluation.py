@@ -112,7 +112,9 @@ def rollout_batch(
     return returns, lengths
 
 
-def _rollouts(cache, level, policy, latents, seeds, max_batch):
+def run_episodes(cache: EnvCache, level: float, policy: Any, latents: Sequence[int],
+                 seeds: Sequence[int], max_batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """One deterministic episode per (latent, seed), in lock-step batches of reused envs."""
     returns, lengths = [], []
     for i in range(0, len(seeds), max_batch):
         envs = cache.get(level, seeds[i:i + max_batch])
@@ -149,7 +151,7 @@ def evaluate_level(
     sel_latents = [z for z in latent_ids for _ in range(n_select)]
     sel_seeds = [episode_seed(seed, level_index, SELECT_PHASE, z, e)
                  for z in latent_ids for e in range(n_select)]
-    sel_returns, sel_lengths = _rollouts(cache, level, policy, sel_latents, sel_seeds,
+    sel_returns, sel_lengths = run_episodes(cache, level, policy, sel_latents, sel_seeds,
                                          max_batch)
     per_latent = sel_returns.reshape(len(latent_ids), n_select)
     means = per_latent.mean(axis=1)
@@ -158,7 +160,7 @@ def evaluate_level(
     # Reporting: fresh episodes (seeds from the report phase) of the selected latent.
     rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
                  for e in range(n_report)]
-    rep_returns, rep_lengths = _rollouts(cache, level, policy, [selected] * n_report,
+    rep_returns, rep_lengths = run_episodes(cache, level, policy, [selected] * n_report,
                                          rep_seeds, max_batch)
     return {
         "level": float(level),
