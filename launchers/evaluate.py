@@ -22,12 +22,6 @@ from launchers import common, runs
 from smerl_dmc import evaluation
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("workdir", None, "a finished training run directory")
-flags.DEFINE_string("perturbation", "all", "perturbation name, or 'all' for the task's every one")
-flags.DEFINE_integer("n_select", None, "selection episodes per latent (default: config.eval)")
-flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
-flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
-flags.DEFINE_bool("force", False, "re-evaluate even if eval/<perturbation>.json exists")
 
 
 def eval_path(workdir: str, perturbation: str) -> str:
@@ -84,6 +78,16 @@ def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, w
     return out
 
 
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_string("workdir", None, "a finished training run directory")
+    flags.DEFINE_string("perturbation", "all", "perturbation, or 'all' (every one of the task)")
+    flags.DEFINE_integer("n_select", None, "selection episodes per latent (default: config.eval)")
+    flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
+    flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
+    flags.DEFINE_bool("force", False, "re-evaluate even if eval/<perturbation>.json exists")
+
+
 def main(argv):
     if len(argv) > 1:
         raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -100,4 +104,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     common.main_with_errors(main)

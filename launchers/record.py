@@ -20,12 +20,6 @@ from launchers import common, runs
 from smerl_dmc import recording
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("workdir", None, "a finished training run directory")
-flags.DEFINE_string("perturbation", None, "perturbation (default: none, the training task)")
-flags.DEFINE_float("level", 0.0, "perturbation level")
-flags.DEFINE_string("out", None, "output .rrd path")
-flags.DEFINE_integer("seed", 0, "environment seed of the recorded episodes")
-flags.DEFINE_list("latents", None, "latents to record (default: all)")
 
 
 def default_path(workdir: str, perturbation: str | None, level: float) -> str:
@@ -68,6 +62,16 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
     return out
 
 
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_string("workdir", None, "a finished training run directory")
+    flags.DEFINE_string("perturbation", None, "perturbation (default: none, the training task)")
+    flags.DEFINE_float("level", 0.0, "perturbation level")
+    flags.DEFINE_string("out", None, "output .rrd path")
+    flags.DEFINE_integer("seed", 0, "environment seed of the recorded episodes")
+    flags.DEFINE_list("latents", None, "latents to record (default: all)")
+
+
 def main(argv):
     if len(argv) > 1:
         raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -78,4 +82,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     common.main_with_errors(main)

@@ -20,8 +20,6 @@ from launchers import common
 from smerl_dmc import report
 
 FLAGS = flags.FLAGS
-flags.DEFINE_list("runs", None, "run directories or globs (comma separated)")
-flags.DEFINE_string("out", None, "output directory")
 
 
 def expand_runs(patterns) -> list[str]:
@@ -52,6 +50,12 @@ def make(run_dirs, out: str) -> dict:
     return written
 
 
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_list("runs", None, "run directories or globs (comma separated)")
+    flags.DEFINE_string("out", None, "output directory")
+
+
 def main(argv):
     if len(argv) > 1:
         raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -61,4 +65,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     common.main_with_errors(main)

@@ -25,12 +25,6 @@ import tasks
 from launchers import common, configs, pool, runs
 
 FLAGS = flags.FLAGS
-flags.DEFINE_string("task", None, "task name")
-flags.DEFINE_enum("preset", "paper", ["paper", "demo"], "budgets: the paper's, or the demo's")
-flags.DEFINE_string("root", None, "directory holding every run (default runs/<task>)")
-flags.DEFINE_list("methods", None, "methods (default: the preset's)")
-flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
-flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
 
 # Per task: demo budgets that finish the whole pipeline in about 10 minutes on 2 cores.
 DEMO = {
@@ -172,6 +166,16 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     return summary
 
 
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_string("task", None, "task name")
+    flags.DEFINE_enum("preset", "paper", ["paper", "demo"], "budgets: the paper's, or the demo's")
+    flags.DEFINE_string("root", None, "directory holding every run (default runs/<task>)")
+    flags.DEFINE_list("methods", None, "methods (default: the preset's)")
+    flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
+    flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
+
+
 def main(argv):
     if len(argv) > 1:
         raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -184,4 +188,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     common.main_with_errors(main)

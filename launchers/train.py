@@ -31,12 +31,6 @@ from smerl_dmc.metrics import CsvLogger
 
 TRAIN_STATE = "launchers.train/1"
 FLAGS = flags.FLAGS
-flags.DEFINE_string("task", None, "task name (tasks.TASKS)")
-flags.DEFINE_string("method", None, "method name: " + ", ".join(configs.ALL_METHODS))
-flags.DEFINE_integer("seed", None, "run seed (every random source derives from it)")
-flags.DEFINE_string("workdir", None, "run directory")
-flags.DEFINE_bool("resume", False, "continue a killed run from its latest checkpoint")
-flags.DEFINE_bool("progress", True, "print a progress line every log interval")
 
 
 def _truncate_metrics(path: str, env_steps: int) -> None:
@@ -190,6 +184,16 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
     return final
 
 
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_string("task", None, "task name (tasks.TASKS)")
+    flags.DEFINE_string("method", None, "method name: " + ", ".join(configs.ALL_METHODS))
+    flags.DEFINE_integer("seed", None, "run seed (every random source derives from it)")
+    flags.DEFINE_string("workdir", None, "run directory")
+    flags.DEFINE_bool("resume", False, "continue a killed run from its latest checkpoint")
+    flags.DEFINE_bool("progress", True, "print a progress line every log interval")
+
+
 def main(argv):
     if len(argv) > 1:
         raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
@@ -223,4 +227,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
+    define_flags()
     common.main_with_errors(main)
