@@ -9,11 +9,13 @@ For every task, on the same compiled model (the one ``tasks.load`` builds), it t
 - ``composer``: ``tasks.load(..., backend='composer')`` (composer.Environment's step),
 - ``fast``: ``tasks.load(...)`` (the default backend),
 - ``raw``: a bare loop on a fresh ``MjData`` of the same ``MjModel``: write ctrl, ``mj_step(m, d,
-  n_substeps)``, copy the observation arrays; it resets (``mj_resetData`` + ``mj_forward``) at
-  the same steps where the fast run's episodes ended, so both do the same number of resets.
+  n_substeps)``, copy the observation arrays; where the fast run reset, it resets to the same
+  initial state (``mj_resetData``, qpos/qvel, ``mj_forward``), so both simulate the same
+  trajectories (same contacts, same physics cost) and do the same resets.
 
 and prints steps/s and the slow-down factors ``composer/raw`` and ``fast/raw`` (time per step
-relative to the raw loop; 1.0 = as fast as raw). Each figure is the best of ``--repeats``
+relative to the raw loop; 1.0 = as fast as raw), measured in process CPU time (robust to a
+shared machine: time spent preempted is not counted). Each figure is the best of ``--repeats``
 interleaved bursts of ``--steps`` steps (short interleaved bursts and the minimum make the
 figures robust to a shared, busy machine). Nothing is asserted: speed is not a test.
 """
@@ -35,6 +37,8 @@ import numpy as np  # noqa: E402
 
 import tasks  # noqa: E402
 
+_clock = time.process_time  # CPU time: robust to a shared machine (preemption is not counted)
+
 
 def _actions(env, steps, seed=0):
     spec = env.action_spec()
@@ -42,38 +46,48 @@ def _actions(env, steps, seed=0):
 
 
 def time_env(env, actions):
-    """Seconds for len(actions) env.step calls (after one reset), and the steps that ended."""
+    """CPU seconds for len(actions) env.step calls (after one reset), and the episode starts:
+    {step index: (qpos, qvel)} for index -1 (the reset) and every step that returned FIRST."""
     env.reset()
+    data = env.physics.data
+    starts = {-1: (data.qpos.copy(), data.qvel.copy())}
     step = env.step
-    ends = []
-    t0 = time.perf_counter()
+    t0 = _clock()
     for i, a in enumerate(actions):
-        if step(a).step_type == 2:  # LAST
-            ends.append(i)
-    return time.perf_counter() - t0, ends
+        if step(a).step_type == 0:  # FIRST: the step after a LAST reset the env
+            starts[i] = (data.qpos.copy(), data.qvel.copy())
+    return _clock() - t0, starts
 
 
-def time_raw(env, actions, ends):
-    """A Gym-style frame-skip loop on the env's compiled model (fresh MjData)."""
+def time_raw(env, actions, starts):
+    """A Gym-style frame-skip loop on the env's compiled model (fresh MjData).
+
+    Mirrors the env run: the same actions, and where the env reset, a reset to the same initial
+    state (mj_resetData, set qpos/qvel, mj_forward), so both simulate the same trajectories.
+    """
     m = env.physics.model.ptr
     d = mujoco.MjData(m)
     n = env._n_sub_steps
     # the same observation entries the task returns
     fields = env.task.robot.observation_indices().values()
     arrays = [(getattr(d, field), idx) for field, idx in fields]
-    ctrl = d.ctrl
-    ends = set(ends)
+    ctrl, qpos, qvel = d.ctrl, d.qpos, d.qvel
+    q, v = starts[-1]
+    qpos[:], qvel[:] = q, v
     mujoco.mj_forward(m, d)
-    t0 = time.perf_counter()
+    t0 = _clock()
     for i, a in enumerate(actions):
-        ctrl[:] = a
-        mujoco.mj_step(m, d, n)
-        obs = [arr[idx] for arr, idx in arrays]
-        if i in ends:
+        start = starts.get(i)
+        if start is None:
+            ctrl[:] = a
+            mujoco.mj_step(m, d, n)
+        else:
             mujoco.mj_resetData(m, d)
+            qpos[:], qvel[:] = start
             mujoco.mj_forward(m, d)
+        obs = [arr[idx] for arr, idx in arrays]
     del obs
-    return time.perf_counter() - t0
+    return _clock() - t0
 
 
 def bench(name, steps, repeats, perturbation=None, level=0.0, **options):
@@ -83,13 +97,13 @@ def bench(name, steps, repeats, perturbation=None, level=0.0, **options):
     episodes = 0
     for r in range(repeats):
         actions = _actions(envs["fast"], steps, seed=r)
-        t_fast, ends = time_env(envs["fast"], actions)
+        t_fast, starts = time_env(envs["fast"], actions)
         t_comp, _ = time_env(envs["composer"], actions)
-        t_raw = time_raw(envs["fast"], actions, ends)
+        t_raw = time_raw(envs["fast"], actions, starts)
         best["fast"] = min(best["fast"], t_fast)
         best["composer"] = min(best["composer"], t_comp)
         best["raw"] = min(best["raw"], t_raw)
-        episodes += len(ends)
+        episodes += len(starts) - 1
     sps = {k: steps / v for k, v in best.items()}
     return sps, episodes / (repeats * steps) * 1000
 

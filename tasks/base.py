@@ -22,7 +22,6 @@ import math
 import numpy as np
 from dm_control import composer
 
-_INF = float("inf")
 _FLOAT64 = np.dtype(np.float64)
 
 
@@ -50,6 +49,8 @@ class SmerlTask(composer.Task):
         self._terminated = False
         self._x_velocity = 0.0
         self._ctrl = None
+        self._qpos = None
+        self._x_adr = 0
         self._action_shape = None
 
     # -- structure ------------------------------------------------------------------------------
@@ -87,6 +88,8 @@ class SmerlTask(composer.Task):
         del random_state
         data = physics.data.ptr
         self._ctrl = data.ctrl
+        self._qpos = data.qpos
+        self._x_adr = int(physics.bind(self._robot.x_joint).qposadr)
         self._action_shape = (physics.model.nu,)
         if not physics.model.actuator_ctrllimited.all():
             raise ValueError(f"{self.task_name}: every actuator must be ctrllimited")
@@ -98,7 +101,7 @@ class SmerlTask(composer.Task):
         self._terminated = False
         self._x_velocity = 0.0
         self.initialize_robot(physics, random_state)
-        self._x_before = self._robot.x()
+        self._x_before = self._qpos.item(self._x_adr)
 
     def initialize_robot(self, physics, random_state):
         raise NotImplementedError
@@ -107,7 +110,7 @@ class SmerlTask(composer.Task):
         del physics, random_state
         a = self.check_action(action)
         self._step += 1
-        self._x_before = self._robot.x()
+        self._x_before = self._qpos.item(self._x_adr)
         # As in the official (Gym) envs the action is written as given: MuJoCo clamps it to the
         # actuators' ctrlrange ([-1, 1], ctrllimited) when it computes the forces, and the
         # control cost of the velocity tasks is computed on data.ctrl (the action, after a motor
@@ -123,14 +126,15 @@ class SmerlTask(composer.Task):
             raise ValueError(
                 f"{self.task_name}: action must have shape {self._action_shape} (one entry per "
                 f"actuator, in [-1, 1]); got shape {a.shape}")
-        if not a.dot(a) < _INF:  # NaN (or inf) somewhere; a plain comparison is the cheap test
+        total = sum(a.tolist())  # (the cheapest finiteness test for a few entries)
+        if total - total != 0.0:  # NaN or inf somewhere (or an overflowing sum)
             if not np.isfinite(a).all():
                 raise ValueError(f"{self.task_name}: action must be finite; got {a.tolist()}")
         return a
 
     def _evaluate(self):
         if self._evaluated_step != self._step:
-            self._x_velocity = (self._robot.x() - self._x_before) / self._dt
+            self._x_velocity = (self._qpos.item(self._x_adr) - self._x_before) / self._dt
             self._reward, self._terminated = self.reward_and_termination()
             self._evaluated_step = self._step
 

@@ -109,8 +109,10 @@ class LocomotionVelocity(_SuiteRobotTask):
         if ok and self._state_bound is not None:
             bound = self._state_bound
             q, v = self._state_views
-            # max(|.|) < bound is False for NaN too
-            ok = bool(np.abs(q()).max() < bound) and bool(np.abs(v()).max() < bound)
+            values = q().tolist() + v().tolist()  # (a few entries: Python is cheaper here)
+            total = sum(values)
+            ok = (max(values) < bound and min(values) > -bound
+                  and total - total == 0.0)  # (the sum catches a NaN that max/min may skip)
         return ok
 
     def reward_and_termination(self):

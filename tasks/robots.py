@@ -155,6 +155,11 @@ class SuiteRobot(composer.Entity):
     def torso(self):
         return self._torso
 
+    @property
+    def x_joint(self):
+        """The joint whose position is the robot's x (the root x slide)."""
+        return self._mjcf_root.find("joint", self._spec.root_x)
+
     def joint(self, name: str):
         joint = self._mjcf_root.find("joint", name)
         if joint is None:
@@ -208,8 +213,10 @@ class SuiteRobot(composer.Entity):
         v = c["qvel"][c["qvel_obs"]]
         clip = self._spec.qvel_clip
         if clip is not None:
-            np.minimum(v, clip, out=v)
-            np.maximum(v, -clip, out=v)
+            values = v.tolist()  # (cheaper than two ufunc calls when nothing needs clipping)
+            if max(values) > clip or min(values) < -clip:
+                np.minimum(v, clip, out=v)
+                np.maximum(v, -clip, out=v)
         return v
 
     def x(self) -> float:
@@ -328,6 +335,10 @@ class PointRobot(composer.Entity):
     @property
     def joints(self):
         return (self._jx, self._jy)
+
+    @property
+    def x_joint(self):
+        return self._jx
 
     def after_compile(self, physics, random_state):
         del random_state
