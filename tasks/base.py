@@ -44,7 +44,7 @@ class SmerlTask(composer.Task):
         self._step = 0
         self._x_before = 0.0
         # Results of the latest step, evaluated lazily once all after_step hooks have run.
-        self._evaluated_step = -1
+        self._evaluated_step = 0
         self._reward = 0.0
         self._terminated = False
         self._x_velocity = 0.0

@@ -217,7 +217,15 @@ class ForcePerturbation(Perturbation):
         self._mode = mode
         cal = FORCE_CALIBRATION[task.task_name]
         self._calibration = cal
-        self._scale = cal.scale if scale is None else float(scale)
+        if scale is not None:
+            try:
+                scale = float(scale)
+            except (TypeError, ValueError):
+                scale = math.nan
+            if not math.isfinite(scale):
+                raise ValueError(f"force scale must be a finite number (or None for the "
+                                 f"calibrated {cal.scale}); got {scale!r}")
+        self._scale = cal.scale if scale is None else scale
         self._force = cal.sign * self._scale * self._level
         self._joint = task.robot.joint(cal.joint)
         self._dof = None

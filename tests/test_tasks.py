@@ -88,11 +88,21 @@ def test_registry_names_and_level_grids():
     (dict(name="cheetah_goal", perturbation="force", level=100, mode="x"), "pulse"),
     (dict(name="nav2d", perturbation="wall", level=1, layout="zigzag"), "center"),
     (dict(name="nav2d", backend="gpu"), "valid backends: fast, composer"),
+    (dict(name="hopper_velocity", perturbation="force", level=10, scale="big"), "finite"),
 ])
 def test_load_errors_name_valid_choices(kwargs, match):
     name = kwargs.pop("name")
     with pytest.raises(ValueError, match=match):
         tasks.load(name, **kwargs)
+
+
+def test_options_and_force_scale_override():
+    assert tasks.options("nav2d") == {"backend": "fast"}
+    assert tasks.options("cheetah_goal", "force") == {"backend": "fast", "mode": "pulse",
+                                                       "scale": None}
+    assert tasks.options("nav2d", "wall") == {"backend": "fast", "layout": "center"}
+    env = tasks.load("walker_velocity", perturbation="force", level=100, scale=1.0, seed=0)
+    assert env.perturbation.force == -100.0 and env.perturbation.describe()["scale"] == 1.0
 
 
 def test_levels_errors():
