@@ -80,8 +80,12 @@ def make_env(config, *, perturbation=None, level=0.0, seed=None, **extra):
 
 def make_agent(config, env):
     if config.method == "rarl":
-        return agents.RarlAgent(env, agents.RarlConfig.from_dict(config.agent.to_dict()),
-                                seed=int(config.seed))
+        rarl = agents.RarlConfig.from_dict(config.agent.to_dict())
+        # The adversary pushes the robot of the training env only, through its hook
+        # (tasks/adversary.py); evaluation envs come from make_env and never have one.
+        if rarl.adversary_enabled and getattr(env, "adversary", None) is None:
+            tasks.attach_adversary(env, rarl.adversary_bound)
+        return agents.RarlAgent(env, rarl, seed=int(config.seed))
     agent_cfg = agents.DiversityConfig.from_dict(config.agent.to_dict())
     return agents.DiversityAgent(env.observation_spec(), env.action_spec(), agent_cfg,
                                  seed=int(config.seed))

@@ -4,10 +4,14 @@ Public API (docs/interfaces.md, docs/tasks.md):
 
 - ``load(name, *, perturbation=None, level=0.0, seed=None, **options) -> dm_env.Environment``
 - ``TASKS``, ``PERTURBATIONS[name]``, ``levels(name, perturbation)``, ``options(name, pert)``
-- building blocks for other code (e.g. a RARL adversary hook): the task classes, robots, the
-  ``Perturbation`` hook base class and the two environment backends.
+- building blocks for other code: the task classes, robots, the ``Perturbation`` hook base
+  class and the two environment backends;
+- the RARL adversary (tasks/adversary.py): ``load(..., adversary=bound)`` or
+  ``attach_adversary(env, bound)`` installs an ``AdversaryHook`` as ``env.adversary``.
 """
 
+from tasks.adversary import ADVERSARY_AXES, ADVERSARY_BODIES, AdversaryHook
+from tasks.adversary import attach as attach_adversary
 from tasks.environment import ComposerEnvironment, FastEnvironment
 from tasks.locomotion import CheetahGoal, HopperVelocity, LocomotionVelocity, WalkerVelocity
 from tasks.navigation import Nav2D
@@ -28,6 +32,9 @@ from tasks.registry import BACKENDS, PERTURBATIONS, TASKS, levels, load, options
 from tasks.robots import ROBOTS, PointRobot, RobotSpec, SuiteRobot
 
 __all__ = [
+    "ADVERSARY_AXES",
+    "ADVERSARY_BODIES",
+    "AdversaryHook",
     "BACKENDS",
     "FORCE_CALIBRATION",
     "FORCE_MODES",
@@ -53,6 +60,7 @@ __all__ = [
     "SuiteRobot",
     "WalkerVelocity",
     "WallPerturbation",
+    "attach_adversary",
     "levels",
     "load",
     "options",

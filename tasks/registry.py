@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from tasks import adversary as adversary_hooks
 from tasks import environment, perturbations
 from tasks.locomotion import CheetahGoal, HopperVelocity, WalkerVelocity
 from tasks.navigation import Nav2D
@@ -64,7 +65,8 @@ def options(name: str, perturbation: str | None = None) -> dict:
 
 
 def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
-         seed: int | np.random.RandomState | None = None, **options_):
+         seed: int | np.random.RandomState | None = None, adversary: float | None = None,
+         **options_):
     """Builds a task's environment, optionally with one perturbation at ``level``.
 
     Args:
@@ -78,6 +80,8 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
         (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end) and ``scale``
         (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,
         ``'u'``). ``options(name, perturbation)`` lists them.
+      adversary: ``None`` (default) or the force bound (N) of a RARL adversary hook installed
+        as ``env.adversary`` (tasks/adversary.py; training environments of RARL only).
 
     Returns:
       A ``dm_env.Environment`` with the extras of docs/interfaces.md.
@@ -119,4 +123,11 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
     hook = None
     if perturbation is not None:
         hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)
-    return _ENV_CLASSES[backend](task, task_name=name, perturbation=hook, random_state=seed)
+    if adversary is not None:
+        adversary_hook = adversary_hooks.AdversaryHook(task, adversary)  # validates the bound
+    env = _ENV_CLASSES[backend](task, task_name=name, perturbation=hook, random_state=seed)
+    env.adversary = None
+    if adversary is not None:
+        adversary_hook.install(env)
+        env.adversary = adversary_hook
+    return env
