@@ -143,6 +143,19 @@ def test_attach_equals_the_load_option():
             break
 
 
+def test_both_backends_apply_the_same_forces():
+    fast = tasks.load("cheetah_goal", seed=4, adversary=5.0)
+    slow = tasks.load("cheetah_goal", seed=4, adversary=5.0, backend="composer")
+    rng = np.random.default_rng(2)
+    _same_timestep(fast.reset(), slow.reset())
+    for _ in range(30):
+        adv, act = rng.uniform(-1, 1, 6), rng.uniform(-1, 1, 6)
+        fast.adversary.set_action(adv)
+        slow.adversary.set_action(adv)
+        _same_timestep(fast.step(act), slow.step(act))
+    assert fast.adversary.applied_force.any()
+
+
 def test_evaluation_envs_have_no_adversary():
     from launchers import configs, runs
 
