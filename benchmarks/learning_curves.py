@@ -1,0 +1,89 @@
+"""fp32 vs bf16 learning curves: collect runs' episode returns into CSVs and plot them.
+
+    python benchmarks/learning_curves.py --runs /tmp/curves --out results/curves \
+        --figure docs/img/bf16_learning_curves.png
+
+Reads ``RUNS/{task}-{fp32,bf16}-s{seed}/metrics.csv`` (``launchers.train`` output), writes one
+CSV per run (``env_steps, task_return`` of every finished episode) to ``--out`` and one figure:
+per task, the mean over seeds of the episode return in bins of ``--bins`` env steps, with the
+seeds' range shaded.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import os
+import re
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+PATTERN = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<prec>fp32|bf16)-s(?P<seed>\d+)$")
+
+
+def read_run(path: str) -> np.ndarray:
+    rows = []
+    with open(os.path.join(path, "metrics.csv")) as f:
+        for row in csv.DictReader(f):
+            if row["row"] == "episode":
+                rows.append((float(row["env_steps"]), float(row["task_return"])))
+    return np.array(rows).reshape(-1, 2)
+
+
+def binned(curve: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    idx = np.digitize(curve[:, 0], edges[1:-1])
+    return np.array([curve[idx == i, 1].mean() if np.any(idx == i) else np.nan
+                     for i in range(len(edges) - 1)])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--runs", default="/tmp/curves")
+    parser.add_argument("--out", default="results/curves")
+    parser.add_argument("--figure", default="docs/img/bf16_learning_curves.png")
+    parser.add_argument("--bins", default="nav2d=1000,cheetah_goal=1000")
+    args = parser.parse_args()
+    bins = {k: int(v) for k, v in (item.split("=") for item in args.bins.split(","))}
+    runs: dict[str, dict[str, list[np.ndarray]]] = {}
+    os.makedirs(args.out, exist_ok=True)
+    for path in sorted(glob.glob(os.path.join(args.runs, "*"))):
+        m = PATTERN.match(os.path.basename(path))
+        if not m or not os.path.exists(os.path.join(path, "metrics.csv")):
+            continue
+        curve = read_run(path)
+        name = f"{m['task']}_{m['prec']}_s{m['seed']}.csv"
+        np.savetxt(os.path.join(args.out, name), curve, delimiter=",",
+                   header="env_steps,task_return", comments="", fmt=["%d", "%.6g"])
+        runs.setdefault(m["task"], {}).setdefault(m["prec"], []).append(curve)
+    task_names = sorted(runs)
+    fig, axes = plt.subplots(1, len(task_names), figsize=(5.5 * len(task_names), 4),
+                             squeeze=False)
+    for ax, task in zip(axes[0], task_names, strict=True):
+        last = min(c[-1, 0] for curves in runs[task].values() for c in curves)
+        width = bins.get(task, 1000)
+        edges = np.arange(0, last + width, width)
+        for prec, color in (("fp32", "tab:blue"), ("bf16", "tab:orange")):
+            curves = runs[task].get(prec, [])
+            if not curves:
+                continue
+            ys = np.array([binned(c, edges) for c in curves])
+            x = 0.5 * (edges[:-1] + edges[1:])
+            ax.plot(x, np.nanmean(ys, 0), color=color, label=f"{prec} ({len(curves)} seeds)")
+            ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), color=color, alpha=0.2)
+        ax.set_title(f"{task}: SMERL, episode task return")
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(f"mean return per {width}-step bin")
+        ax.legend()
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(args.figure) or ".", exist_ok=True)
+    fig.savefig(args.figure, dpi=110)
+    print(f"wrote {args.figure} and {len(glob.glob(os.path.join(args.out, '*.csv')))} CSVs")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,244 @@
+"""Training throughput: SMERL (ours, fp32 and bf16) vs Stable-Baselines3 SAC, in one run.
+
+    MUJOCO_GL=disable python benchmarks/train_throughput.py [--task cheetah_goal]
+        [--burst 250] [--rounds 6] [--sections train,parallel,eval]
+
+Sections (``--sections``):
+
+- ``train``: in one process, on the same task with the same network sizes (2x256), batch (256),
+  one gradient step per env step and 1 torch thread, it times bursts of ``--burst`` training
+  steps (env step + action + SAC update, and for ours the discriminator update) for
+  ``ours-fp32``, ``ours-bf16`` and ``sb3-sac`` (SB3 through ``tasks.gym``), interleaved round by
+  round (so a busy shared machine slows all of them alike), after a warm-up past
+  ``learning_starts`` (1000). Prints, per configuration, steps/s in wall time and in process CPU
+  time (time the process was actually running: robust to other processes), each the median over
+  ``--rounds``, and the ratio ours/SB3 (median of the per-round ratios).
+- ``parallel``: one training process alone, then two side by side (``ours-fp32``); prints each
+  one's steps/s and the total of two over one.
+- ``eval``: ``smerl_dmc.evaluation.evaluate_perturbation`` on the ``force`` grid of the task with
+  an untrained 2x256 agent, ``workers=2`` (5 selection + 5 report episodes per latent/level);
+  prints env steps/s (wall) and per CPU-second of the workers.
+
+The device is ``DiversityConfig.device='auto'`` (CUDA when present); figures in
+docs/performance.md are CPU-only. Nothing is asserted: speed is not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import functools
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+
+os.environ.setdefault("MUJOCO_GL", "disable")
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+import agents  # noqa: E402
+import tasks  # noqa: E402
+from launchers import configs  # noqa: E402
+from smerl_dmc import evaluation  # noqa: E402
+from smerl_dmc.loop import EnvironmentLoop  # noqa: E402
+
+LEARNING_STARTS = 1000
+
+
+# ------------------------------------------------------------------------------ trainers
+class Ours:
+    """SMERL (K=5, discriminator trained every step; gate threshold never reached here, which
+    changes no compute: the intrinsic reward is computed for every minibatch either way)."""
+
+    def __init__(self, task: str, bf16: bool, seed: int = 0):
+        self.env = tasks.load(task, seed=seed)
+        self.episode_steps = configs.EPISODE_STEPS[task]
+        cfg = agents.method_config(
+            "smerl", r_sac=1e6, bf16=bf16, learning_starts=LEARNING_STARTS, num_threads=1,
+            max_episode_steps=configs.EPISODE_STEPS[task], buffer_episodes=200, device="auto")
+        self.agent = agents.DiversityAgent(self.env.observation_spec(), self.env.action_spec(),
+                                           cfg, seed=seed)
+        self.loop = EnvironmentLoop(self.env, self.agent)
+
+    def warm_up(self) -> None:
+        self.loop.run(LEARNING_STARTS + self.episode_steps + 100)
+        assert self.agent.num_updates > 0
+
+    def run(self, steps: int) -> None:
+        self.loop.run(steps)
+
+
+class SB3:
+    """Stable-Baselines3 SAC on the same task through tasks.gym (shimmy)."""
+
+    def __init__(self, task: str, seed: int = 0):
+        import stable_baselines3 as sb3
+
+        import tasks.gym
+        self.model = sb3.SAC(
+            "MlpPolicy", tasks.gym.make(task, seed=seed), learning_starts=LEARNING_STARTS,
+            batch_size=256, buffer_size=200_000, train_freq=1, gradient_steps=1,
+            policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0)
+
+    def warm_up(self) -> None:
+        self.run(LEARNING_STARTS + 200)
+
+    def run(self, steps: int) -> None:
+        self.model.learn(steps, reset_num_timesteps=False, log_interval=10**9)
+
+
+def make_trainer(name: str, task: str):
+    if name == "ours-fp32":
+        return Ours(task, bf16=False)
+    if name == "ours-bf16":
+        return Ours(task, bf16=True)
+    if name == "sb3-sac":
+        return SB3(task)
+    raise ValueError(name)
+
+
+def timed(fn, *args) -> tuple[float, float]:
+    w, c = time.perf_counter(), time.process_time()
+    fn(*args)
+    return time.perf_counter() - w, time.process_time() - c
+
+
+# ------------------------------------------------------------------------------ sections
+def section_train(args) -> dict:
+    torch.set_num_threads(1)
+    names = ["ours-fp32", "ours-bf16", "sb3-sac"]
+    trainers = {}
+    for name in names:
+        trainers[name] = make_trainer(name, args.task)
+        trainers[name].warm_up()
+    wall = {n: [] for n in names}
+    cpu = {n: [] for n in names}
+    for _ in range(args.rounds):
+        for name in names:
+            w, c = timed(trainers[name].run, args.burst)
+            wall[name].append(args.burst / w)
+            cpu[name].append(args.burst / c)
+    print(f"\n[train] {args.task}, 2x256, batch 256, 1 update/step, 1 thread; "
+          f"{args.rounds} interleaved rounds of {args.burst} steps (median)")
+    print(f"{'config':<10} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
+          f"{'x SB3 CPU':>10}")
+    out = {}
+    for name in names:
+        rw = statistics.median(a / b for a, b in zip(wall[name], wall["sb3-sac"], strict=True))
+        rc = statistics.median(a / b for a, b in zip(cpu[name], cpu["sb3-sac"], strict=True))
+        out[name] = dict(wall=statistics.median(wall[name]), cpu=statistics.median(cpu[name]),
+                         ratio_wall=rw, ratio_cpu=rc)
+        print(f"{name:<10} {out[name]['wall']:>13.1f} {out[name]['cpu']:>12.1f} {rw:>11.2f} "
+              f"{rc:>10.2f}")
+    return out
+
+
+def worker_main(args) -> None:
+    """One training process for the parallel section: warm up, then train for --seconds."""
+    torch.set_num_threads(1)
+    trainer = make_trainer(args.worker, args.task)
+    trainer.warm_up()
+    steps, w0, c0 = 0, time.perf_counter(), time.process_time()
+    while time.perf_counter() - w0 < args.seconds:
+        trainer.run(100)
+        steps += 100
+    w, c = time.perf_counter() - w0, time.process_time() - c0
+    print(json.dumps(dict(steps=steps, wall=w, cpu=c)))
+
+
+def _spawn(args, n: int) -> list[dict]:
+    cmd = [sys.executable, os.path.abspath(__file__), "--task", args.task, "--worker",
+           "ours-fp32", "--seconds", str(args.seconds)]
+    procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(n)]
+    return [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
+
+
+def section_parallel(args) -> dict:
+    one = _spawn(args, 1)[0]
+    two = _spawn(args, 2)
+    rate1 = one["steps"] / one["wall"]
+    rates2 = [r["steps"] / r["wall"] for r in two]
+    print(f"\n[parallel] ours-fp32 on {args.task}, {args.seconds:.0f} s of training per process")
+    print(f"one process alone:     {rate1:7.1f} steps/s wall ({one['steps'] / one['cpu']:.1f} "
+          f"per CPU-s)")
+    for i, (r, rate) in enumerate(zip(two, rates2, strict=True)):
+        print(f"side by side, run {i}:  {rate:7.1f} steps/s wall ({r['steps'] / r['cpu']:.1f} "
+              f"per CPU-s)")
+    cpu1 = one["steps"] / one["cpu"]
+    cpu2 = [r["steps"] / r["cpu"] for r in two]
+    print(f"total of two / one:    {sum(rates2) / rate1:7.2f}x wall "
+          f"({sum(cpu2) / cpu1:.2f}x per CPU-s: what two free cores would give)")
+    return dict(one=rate1, two=rates2, ratio=sum(rates2) / rate1, cpu_one=cpu1, cpu_two=cpu2,
+                cpu_ratio=sum(cpu2) / cpu1)
+
+
+def _untrained_policy(task: str):
+    env = tasks.load(task, seed=0)
+    cfg = agents.method_config("smerl", r_sac=1e6, num_threads=1, buffer_size=1, device="cpu",
+                               max_episode_steps=configs.EPISODE_STEPS[task])
+    return agents.DiversityAgent(env.observation_spec(), env.action_spec(), cfg, seed=0)
+
+
+def _make_env(task: str, perturbation: str, level: float, seed: int):
+    return tasks.load(task, perturbation=perturbation, level=level, seed=seed)
+
+
+def section_eval(args) -> dict:
+    grid = tasks.levels(args.task, "force")
+    if args.eval_levels:
+        grid = grid[:args.eval_levels]
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    w0 = time.perf_counter()
+    result = evaluation.evaluate_perturbation(
+        functools.partial(_make_env, args.task, "force"), grid,
+        make_policy=functools.partial(_untrained_policy, args.task), workers=2)
+    wall = time.perf_counter() - w0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
+    steps = result["env_steps"]
+    print(f"\n[eval] evaluate_perturbation {args.task}/force, {len(grid)} levels, workers=2, "
+          f"untrained 2x256 agent")
+    print(f"{steps} env steps in {wall:.1f} s: {steps / wall:,.0f} env steps/s wall "
+          f"({steps / cpu:,.0f} per worker CPU-s; incl. process start-up)")
+    return dict(steps=steps, wall=wall, cpu=cpu, rate=steps / wall)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--task", default="cheetah_goal")
+    parser.add_argument("--burst", type=int, default=250)
+    parser.add_argument("--rounds", type=int, default=6)
+    parser.add_argument("--seconds", type=float, default=40.0)
+    parser.add_argument("--eval-levels", type=int, default=0, help="0: the whole grid")
+    parser.add_argument("--sections", default="train,parallel,eval")
+    parser.add_argument("--json", default="", help="also write the figures to this file")
+    parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.worker:
+        worker_main(args)
+        return
+    load = os.getloadavg()
+    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch "
+          f"{torch.__version__}, device {agents.DiversityConfig().resolved_device()}, "
+          f"load average before {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    figures = {}
+    for section in args.sections.split(","):
+        figures[section] = {"train": section_train, "parallel": section_parallel,
+                            "eval": section_eval}[section](args)
+    load = os.getloadavg()
+    print(f"\nload average after {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
+    figures["load_after"] = load
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(figures, f, indent=1, default=float)
+
+
+if __name__ == "__main__":
+    np.set_printoptions(precision=3)
+    main()
