@@ -465,9 +465,24 @@ class DiversityAgent:
                         "last_episode": self.last_episode},
         }
 
-    def load_state_dict(self, state: Mapping[str, Any]) -> None:
-        if not isinstance(state, Mapping) or state.get("kind") != "DiversityAgent":
-            raise CheckpointError("the checkpoint does not hold a DiversityAgent state")
+    def policy_state_dict(self) -> dict[str, Any]:
+        """The trained networks evaluation needs (policy, discriminator), nothing else."""
+        return {"kind": "DiversityPolicy", "config": self.config.to_dict(),
+                "observation_size": self.observation_size, "action_size": self.action_size,
+                "policy": self.policy_net.state_dict(),
+                "discriminator": self.discriminator.state_dict()}
+
+    def load_policy_state_dict(self, state: Mapping[str, Any]) -> None:
+        if not isinstance(state, Mapping) or state.get("kind") != "DiversityPolicy":
+            raise CheckpointError("the file does not hold a trained DiversityAgent policy")
+        self._check_compatible(state)
+        try:
+            self.policy_net.load_state_dict(state["policy"])
+            self.discriminator.load_state_dict(state["discriminator"])
+        except (RuntimeError, KeyError) as err:
+            raise CheckpointError(f"the policy does not fit this agent: {err}") from None
+
+    def _check_compatible(self, state: Mapping[str, Any]) -> None:
         saved = state["config"]
         mine = self.config.to_dict()
         diff = [f"{k}: checkpoint {saved.get(k)!r} vs agent {mine[k]!r}"
@@ -479,6 +494,11 @@ class DiversityAgent:
         if diff:
             raise CheckpointError("the checkpoint was written for a different agent ("
                                   + "; ".join(diff) + ")")
+
+    def load_state_dict(self, state: Mapping[str, Any]) -> None:
+        if not isinstance(state, Mapping) or state.get("kind") != "DiversityAgent":
+            raise CheckpointError("the checkpoint does not hold a DiversityAgent state")
+        self._check_compatible(state)
         try:
             self.policy_net.load_state_dict(state["policy"])
             self.critic.load_state_dict(state["critic"])

@@ -200,3 +200,25 @@ def test_resume_with_the_nav2d_task_if_available(tmp_path):
     assert rows == rows_first + rows_second
     a, b = _params(straight.agent), _params(second.agent)
     assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_policy_state_dict_round_trip_and_refusals(tmp_path):
+    trained = _make(seed=1)
+    trained.run(150)
+    agent = trained.agent
+    path = tmp_path / "policy.pt"
+    checkpoint.save(path, agent.policy_state_dict())
+    state = checkpoint.load(path)
+    assert set(state) == {"kind", "config", "observation_size", "action_size", "policy",
+                          "discriminator"}  # no buffer, no optimizer
+    fresh = _make(seed=2).agent
+    fresh.load_policy_state_dict(state)
+    obs = np.random.default_rng(0).normal(size=(7, 2)).astype(np.float32)
+    z = np.arange(7) % 5
+    np.testing.assert_array_equal(fresh.act(obs, z), agent.act(obs, z))
+    np.testing.assert_array_equal(fresh.discriminator_log_prob(obs, z),
+                                  agent.discriminator_log_prob(obs, z))
+    with pytest.raises(CheckpointError, match="policy"):
+        fresh.load_policy_state_dict(agent.state_dict())
+    with pytest.raises(CheckpointError, match="num_latents"):
+        _make(num_latents=3).agent.load_policy_state_dict(state)
