@@ -47,8 +47,12 @@ def main() -> None:
     parser.add_argument("--out", default="results/curves")
     parser.add_argument("--figure", default="docs/img/bf16_learning_curves.png")
     parser.add_argument("--bins", default="nav2d=1000,cheetah_goal=1000")
+    parser.add_argument("--symlog", default="nav2d", help="tasks plotted on a symlog y axis")
+    parser.add_argument("--tail", default="nav2d=5000,cheetah_goal=2000",
+                        help="summary: mean episode return over each run's last N env steps")
     args = parser.parse_args()
     bins = {k: int(v) for k, v in (item.split("=") for item in args.bins.split(","))}
+    tails = {k: int(v) for k, v in (item.split("=") for item in args.tail.split(","))}
     runs: dict[str, dict[str, list[np.ndarray]]] = {}
     os.makedirs(args.out, exist_ok=True)
     for path in sorted(glob.glob(os.path.join(args.runs, "*"))):
@@ -75,6 +79,12 @@ def main() -> None:
             x = 0.5 * (edges[:-1] + edges[1:])
             ax.plot(x, np.nanmean(ys, 0), color=color, label=f"{prec} ({len(curves)} seeds)")
             ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), color=color, alpha=0.2)
+            tail = tails.get(task, 2000)
+            finals = [c[c[:, 0] > last - tail, 1].mean() for c in curves]
+            print(f"{task} {prec}: mean return over the last {tail} env steps per seed "
+                  f"{np.round(finals, 2).tolist()}, mean {np.mean(finals):.2f}")
+        if task in args.symlog.split(","):
+            ax.set_yscale("symlog", linthresh=10)
         ax.set_title(f"{task}: SMERL, episode task return")
         ax.set_xlabel("env steps")
         ax.set_ylabel(f"mean return per {width}-step bin")
