@@ -26,11 +26,17 @@ from launchers import common, configs, pool, runs
 
 FLAGS = flags.FLAGS
 
+# R_SAC: the SAC run's mean deterministic return over r_sac_episodes episodes (the paper's
+# protocol), or the mean return of its last 10 stochastic training episodes (the regime the gate
+# tests: SMERL's gate compares *training* episodes' returns with the threshold).
+R_SAC_SOURCES = {"deterministic": "mean deterministic return, config.r_sac_episodes episodes",
+                 "training": "mean return of the last 10 stochastic training episodes"}
+
 # Per task: demo budgets that finish the whole pipeline in about 10 minutes on 2 cores.
 DEMO = {
-    "nav2d": dict(total_steps=12_000, seeds=(0,), methods=("sac", "sac_k", "diayn", "sac_diayn",
-                                                           "smerl"),
-                  eval={"n_select": 3, "n_report": 3}, record=("wall", 1.5)),
+    "nav2d": dict(total_steps=20_000, seeds=(0,), r_sac_from="training",
+                  methods=("sac", "sac_k", "diayn", "sac_diayn", "smerl"),
+                  eval={}, record=("wall", 1.0)),
 }
 PAPER_SEEDS = (0, 1, 2)
 RECORD_LEVEL = {"nav2d": ("wall", 1.5), "cheetah_goal": ("obstacle", 0.2),
@@ -51,9 +57,11 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         overrides = {"total_steps": p["total_steps"]}
         overrides.update({f"eval.{k}": v for k, v in p["eval"].items()})
         default_methods, default_seeds, rec = p["methods"], p["seeds"], p["record"]
+        r_sac_from = p["r_sac_from"]
     else:
         overrides, default_methods = {}, _default_methods()
         default_seeds, rec = PAPER_SEEDS, RECORD_LEVEL[task]
+        r_sac_from = "deterministic"
     methods = tuple(methods or default_methods)
     for m in methods:
         common.check_choice("method", m, configs.ALL_METHODS)
@@ -61,7 +69,8 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         seeds = tuple(int(s) for s in (seeds or default_seeds))
     except ValueError:
         raise common.UserError(f"--seeds must be integers, got {seeds}") from None
-    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec}
+    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec,
+            "r_sac_from": r_sac_from}
 
 
 def run_name(method: str, seed: int) -> str:
@@ -83,10 +92,12 @@ def _run_or_fail(jobs, parallel):
 
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
-              seeds=None, parallel: int | None = None) -> dict:
+              seeds=None, parallel: int | None = None, r_sac_from: str | None = None) -> dict:
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     p = plan(task, preset, methods, seeds)
+    r_sac_from = r_sac_from or p["r_sac_from"]
+    common.check_choice("R_SAC source", r_sac_from, list(R_SAC_SOURCES))
     os.makedirs(root, exist_ok=True)
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
@@ -98,12 +109,15 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     if failed:
         raise common.UserError(f"SAC training failed; see {failed[0].log}")
     sac_final = runs.read_final(os.path.join(root, run_name("sac", 0)))
-    r_sac = float(sac_final["latent_returns"][0])
+    r_sac = float(sac_final["latent_returns"][0] if r_sac_from == "deterministic"
+                  else sac_final["training_return"])
     eps = configs.get_config(task, "smerl").agent.eps_fraction
     common.atomic_write_json(os.path.join(root, "r_sac.json"), {
         "task": task, "r_sac": r_sac, "eps_fraction": eps,
         "threshold": r_sac - eps * abs(r_sac),
-        "episodes": int(configs.get_config(task, "sac").r_sac_episodes)})
+        "source": r_sac_from, "definition": R_SAC_SOURCES[r_sac_from],
+        "deterministic_return": sac_final["latent_returns"][0],
+        "training_return": sac_final.get("training_return")})
     print(f"R_SAC = {r_sac:.3f}; SMERL threshold = {r_sac - eps * abs(r_sac):.3f}",
           file=sys.stderr)
 
@@ -174,6 +188,8 @@ def define_flags() -> None:
     flags.DEFINE_list("methods", None, "methods (default: the preset's)")
     flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
     flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
+    flags.DEFINE_enum("r_sac_from", None, list(R_SAC_SOURCES),
+                      "how R_SAC is read off the SAC run (default: the preset's)")
 
 
 def main(argv):
@@ -182,7 +198,7 @@ def main(argv):
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
     summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
-                        seeds=FLAGS.seeds, parallel=FLAGS.parallel)
+                        seeds=FLAGS.seeds, parallel=FLAGS.parallel, r_sac_from=FLAGS.r_sac_from)
     if summary["failed"]:
         sys.exit(1)
 

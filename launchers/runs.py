@@ -93,29 +93,11 @@ def make_agent(config, env):
 
 def policy_state(agent) -> dict:
     """The trained networks only (no replay buffer, no optimizers): what evaluation needs."""
-    if hasattr(agent, "policy_state_dict"):
-        return agent.policy_state_dict()
-    return {"kind": "DiversityPolicy", "config": agent.config.to_dict(),
-            "observation_size": agent.observation_size, "action_size": agent.action_size,
-            "policy": agent.policy_net.state_dict(),
-            "discriminator": agent.discriminator.state_dict()}
+    return agent.policy_state_dict()
 
 
 def load_policy_state(agent, state: dict) -> None:
-    if hasattr(agent, "load_policy_state_dict"):
-        agent.load_policy_state_dict(state)
-        return
-    if not isinstance(state, dict) or state.get("kind") != "DiversityPolicy":
-        raise checkpoint.CheckpointError("the file does not hold a trained DiversityAgent policy")
-    if (state["observation_size"], state["action_size"]) != (agent.observation_size,
-                                                             agent.action_size):
-        raise checkpoint.CheckpointError("the policy was trained on other observation/action "
-                                         "sizes than this task's")
-    try:
-        agent.policy_net.load_state_dict(state["policy"])
-        agent.discriminator.load_state_dict(state["discriminator"])
-    except (RuntimeError, KeyError) as e:
-        raise checkpoint.CheckpointError(f"the policy does not fit this agent: {e}") from None
+    agent.load_policy_state_dict(state)
 
 
 def load_policy(workdir: str):

@@ -176,6 +176,8 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
     final = {"env_steps": loop.env_steps, "episodes": loop.episodes,
              "latent_returns": returns, "mean_return": float(np.mean(returns)),
              "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
+             # mean task return of the last (up to) 10 stochastic training episodes
+             "training_return": float(np.mean(recent)) if recent else float("nan"),
              "threshold": getattr(agent, "threshold", None)}
     common.atomic_write_json(runs.final_path(workdir), final)
     if progress:
