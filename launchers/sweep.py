@@ -222,12 +222,11 @@ def run_name(task: str, method: str, seed: int, point: dict) -> str:
 
 def _check_agent_config(config, label: str) -> None:
     """Builds the agent's config the way train will, so a bad value fails here, not N times."""
-    if config.method == "rarl":
-        return
     import agents
 
+    cls = agents.RarlConfig if config.method == "rarl" else agents.DiversityConfig
     try:
-        agents.DiversityConfig.from_dict(config.agent.to_dict())
+        cls.from_dict(config.agent.to_dict())
     except (ValueError, TypeError) as e:
         raise common.UserError(f"{label}: {e}") from None
 
