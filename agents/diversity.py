@@ -31,6 +31,7 @@ import torch.nn.functional as F
 from dm_env import specs
 
 from agents.config import DiversityConfig
+from smerl_dmc import observations
 from smerl_dmc.checkpoint import CheckpointError
 from smerl_dmc.networks import Discriminator, EnsembleMLP, TanhGaussianPolicy
 from smerl_dmc.replay import Batch, ReplayBuffer
@@ -202,15 +203,8 @@ class DiversityAgent:
     # =========================================================================== observations
     def flatten(self, observation) -> np.ndarray:
         """Concatenate the used observation keys (policy keys first) into float32 ``[D]``."""
-        if not self._dict_obs:
-            return np.asarray(observation, dtype=np.float32).reshape(-1).copy()
-        out = np.empty(self.observation_size, dtype=np.float32)
-        start = 0
-        for key in self._keys:
-            size = self._key_sizes[key]
-            out[start:start + size] = np.asarray(observation[key]).reshape(-1)
-            start += size
-        return out
+        return observations.flatten(observation, self._keys, self._key_sizes,
+                                    self.observation_size, self._dict_obs)
 
     def _to_env_action(self, action: np.ndarray) -> np.ndarray:
         out = action.astype(np.float64) * self._action_scale + self._action_offset

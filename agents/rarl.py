@@ -37,6 +37,7 @@ from dm_env import specs
 
 from agents.diversity import LatentPolicy
 from agents.trpo import TRPO_STAT_KEYS, Rollout, TrpoConfig, TrpoLearner
+from smerl_dmc import observations
 from smerl_dmc.checkpoint import CheckpointError
 
 PLAYERS = ("protagonist", "adversary")
@@ -352,15 +353,8 @@ class RarlAgent:
 
     def flatten(self, observation) -> np.ndarray:
         """The used observation keys concatenated into float32 ``[D]``."""
-        if not self._dict_obs:
-            return np.asarray(observation, dtype=np.float32).reshape(-1).copy()
-        out = np.empty(self.observation_size, dtype=np.float32)
-        start = 0
-        for key in self._keys:
-            size = self._key_sizes[key]
-            out[start:start + size] = np.asarray(observation[key]).reshape(-1)
-            start += size
-        return out
+        return observations.flatten(observation, self._keys, self._key_sizes,
+                                    self.observation_size, self._dict_obs)
 
     def _to_env_action(self, action: np.ndarray) -> np.ndarray:
         a = np.clip(action.astype(np.float64).reshape((-1, *self._action_spec.shape)),
