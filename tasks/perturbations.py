@@ -95,6 +95,18 @@ class Perturbation:
         return f"{type(self).__name__}(level={self._level})"
 
 
+class _WindowedPerturbation(Perturbation):
+    """A perturbation acting on control steps ``WINDOW_START .. self._last`` (inclusive)."""
+
+    _last: float = math.inf
+
+    def window(self):
+        return (WINDOW_START, self._last)
+
+    def is_active(self, step: int) -> bool:
+        return WINDOW_START <= step <= self._last
+
+
 # --------------------------------------------------------------------------------------------
 # Obstacle
 # --------------------------------------------------------------------------------------------
@@ -206,7 +218,7 @@ FORCE_CALIBRATION = {
 FORCE_MODES = ("pulse", "sustained")
 
 
-class ForcePerturbation(Perturbation):
+class ForcePerturbation(_WindowedPerturbation):
     name = "force"
     OPTIONS = {"mode": "pulse", "scale": None}
 
@@ -263,13 +275,8 @@ class ForcePerturbation(Perturbation):
     def before_step(self, physics, action, random_state):
         del physics, action, random_state
         step = self._task.step_count
-        self._qfrc[self._dof] = self._force if WINDOW_START <= step <= self._last else 0.0
+        self._qfrc[self._dof] = self._force if self.is_active(step) else 0.0
 
-    def window(self):
-        return (WINDOW_START, self._last)
-
-    def is_active(self, step: int) -> bool:
-        return WINDOW_START <= step <= self._last
 
     def describe(self) -> dict:
         d = super().describe()
@@ -291,7 +298,7 @@ MOTOR_FAILURE_ACTUATORS = {
 }
 
 
-class MotorPerturbation(Perturbation):
+class MotorPerturbation(_WindowedPerturbation):
     name = "motor"
 
     def __init__(self, task, level: float):
@@ -319,14 +326,9 @@ class MotorPerturbation(Perturbation):
         # Runs after task.before_step wrote the action into data.ctrl.
         del physics, action, random_state
         step = self._task.step_count
-        if WINDOW_START <= step <= self._last:
+        if self.is_active(step):
             self._ctrl[self._index] = 0.0
 
-    def window(self):
-        return (WINDOW_START, self._last)
-
-    def is_active(self, step: int) -> bool:
-        return WINDOW_START <= step <= self._last
 
     def describe(self) -> dict:
         d = super().describe()
