@@ -197,13 +197,14 @@ def section_eval(args) -> dict:
     w0 = time.perf_counter()
     result = evaluation.evaluate_perturbation(
         functools.partial(_make_env, args.task, "force"), grid,
-        make_policy=functools.partial(_untrained_policy, args.task), workers=2)
+        make_policy=functools.partial(_untrained_policy, args.task), workers=2,
+        max_batch=args.eval_batch)
     wall = time.perf_counter() - w0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime)
     steps = result["env_steps"]
     print(f"\n[eval] evaluate_perturbation {args.task}/force, {len(grid)} levels, workers=2, "
-          f"untrained 2x256 agent")
+          f"max_batch={args.eval_batch}, untrained 2x256 agent")
     print(f"{steps} env steps in {wall:.1f} s: {steps / wall:,.0f} env steps/s wall "
           f"({steps / cpu:,.0f} per worker CPU-s; incl. process start-up)")
     return dict(steps=steps, wall=wall, cpu=cpu, rate=steps / wall)
@@ -216,6 +217,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--seconds", type=float, default=40.0)
     parser.add_argument("--eval-levels", type=int, default=0, help="0: the whole grid")
+    parser.add_argument("--eval-batch", type=int, default=8,
+                        help="max_batch of the evaluation's lock-step batches")
     parser.add_argument("--sections", default="train,parallel,eval")
     parser.add_argument("--json", default="", help="also write the figures to this file")
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)

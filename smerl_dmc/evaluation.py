@@ -48,27 +48,48 @@ def episode_seed(base_seed: int, level_index: int, phase: int, latent: int, epis
 
 
 class EnvCache:
-    """Builds ``make_env(level, seed)`` environments, reusing built ones when they can be reseeded.
+    """Builds ``make_env(level, seed)`` environments, reusing built ones where they allow it.
 
-    An environment with a ``reseed(seed)`` method (every ``tasks.load`` environment) is reused
-    for later episodes at the same level: ``reseed`` gives it exactly the state a fresh
-    ``make_env(level, seed)`` would have, so results do not depend on the cache, but the cost of
-    building (compiling) a MuJoCo model per episode is paid once per slot instead.
+    - An environment with ``reseed(seed)`` (every ``tasks.load`` environment) is reused for later
+      episodes at the same level: ``reseed`` gives it exactly the state a fresh
+      ``make_env(level, seed)`` would have.
+    - One whose ``level_settable`` is true (``tasks.load`` with a force, motor or obstacle
+      perturbation) is also reused at *other* levels: ``set_level(level)`` then ``reseed(seed)``
+      make it exactly a fresh ``make_env(level, seed)``. This assumes, as ``tasks.load`` with
+      fixed task and options does, that ``make_env`` builds environments that differ from level
+      to level only in the perturbation's level.
+
+    Results therefore do not depend on the cache (tests/test_evaluation.py), but the cost of
+    building (compiling) a MuJoCo model is paid once per slot of a whole sweep instead of once
+    per episode. ``built`` counts the environments built so far.
     """
 
     def __init__(self, make_env: Callable[[float, int], dm_env.Environment]):
         self.make_env = make_env
         self._free: dict[float, list] = {}
+        self.built = 0
+
+    def _take(self, level: float):
+        pool = self._free.get(level)
+        if pool and hasattr(pool[-1], "reseed"):
+            return pool.pop()
+        for other, envs in self._free.items():  # an env of another level that can move here
+            if other != level and envs and getattr(envs[-1], "level_settable", False):
+                env = envs.pop()
+                env.set_level(level)
+                return env
+        return None
 
     def get(self, level: float, seeds: Sequence[int]) -> list:
-        pool = self._free.setdefault(float(level), [])
+        level = float(level)
         envs = []
         for s in seeds:
-            if pool and hasattr(pool[-1], "reseed"):
-                env = pool.pop()
+            env = self._take(level)
+            if env is not None:
                 env.reseed(int(s))
             else:
                 env = self.make_env(level, int(s))
+                self.built += 1
             envs.append(env)
         return envs
 
@@ -184,11 +205,13 @@ def _worker_init(make_env, make_policy, num_threads: int) -> None:
 
     torch.set_num_threads(num_threads)
     _WORKER["make_env"] = make_env
+    _WORKER["cache"] = EnvCache(make_env)  # one per worker: its environments serve every level
     _WORKER["policy"] = make_policy()
 
 
 def _evaluate_level_in_worker(level, level_index, kwargs):
-    return evaluate_level(_WORKER["make_env"], _WORKER["policy"], level, level_index, **kwargs)
+    return evaluate_level(_WORKER["make_env"], _WORKER["policy"], level, level_index,
+                          cache=_WORKER["cache"], **kwargs)
 
 
 def evaluate_perturbation(
@@ -202,22 +225,25 @@ def evaluate_perturbation(
     seed: int = 0,
     workers: int | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
+    max_batch: int = 8,
 ) -> dict:
     """The whole protocol over a level grid.
 
     Give either ``policy`` (evaluated in this process) or ``make_policy`` (a picklable factory; the
     levels are then spread over ``workers`` processes, default ``os.cpu_count()``).
-    ``progress(done, total, level_result)`` is called as levels finish.
+    ``progress(done, total, level_result)`` is called as levels finish. ``max_batch``: the
+    most environments a lock-step batch runs (see ``evaluate_level``).
     """
     if (policy is None) == (make_policy is None):
         raise ValueError("give exactly one of policy= or make_policy=")
     levels = [float(x) for x in levels]
-    kwargs = dict(n_select=n_select, n_report=n_report, seed=seed)
+    kwargs = dict(n_select=n_select, n_report=n_report, seed=seed, max_batch=max_batch)
     start = time.perf_counter()
     results: list[dict | None] = [None] * len(levels)
     if policy is not None:
+        cache = EnvCache(make_env)
         for i, level in enumerate(levels):
-            results[i] = evaluate_level(make_env, policy, level, i, **kwargs)
+            results[i] = evaluate_level(make_env, policy, level, i, cache=cache, **kwargs)
             if progress:
                 progress(i + 1, len(levels), results[i])
     else:

@@ -33,6 +33,8 @@ from dm_control import composer
 from dm_control.composer import environment as composer_environment
 from dm_control.rl import control
 
+from tasks import perturbations as _perturbations
+
 _FIRST = dm_env.StepType.FIRST
 _MID = dm_env.StepType.MID
 _LAST = dm_env.StepType.LAST
@@ -99,6 +101,24 @@ class _Extras:
         would run first (the RNG is re-initialised and a reset is forced). Evaluation reuses
         built environments this way instead of compiling a model per episode."""
         self._random_state.seed(int(seed))
+        self._reset_next_step = True
+
+    @property
+    def level_settable(self) -> bool:
+        """Whether ``set_level`` works here (a force, motor or obstacle perturbation)."""
+        return self.perturbation is not None and self.perturbation.level_settable
+
+    def set_level(self, level: float) -> None:
+        """Moves the environment to another level of its perturbation without rebuilding it:
+        after ``set_level(L)`` and ``reseed(s)`` the next episode is exactly the first episode
+        of a fresh ``tasks.load(task, perturbation=..., level=L, seed=s, <same options>)``
+        (a reset is forced). ValueError for a level outside the grid's range, an environment
+        without a perturbation, or a perturbation whose level shapes the model (wall)."""
+        if self.perturbation is None:
+            raise ValueError(f"this {self.task_name} environment has no perturbation, so it has "
+                             "no level to set")
+        level = _perturbations.check_level(self.task_name, self.perturbation.name, level)
+        self.perturbation.set_level(self._physics, level)
         self._reset_next_step = True
 
     def _fingerprint(self) -> np.ndarray:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import mujoco
 import numpy as np
 from dm_control import composer, mjcf
 
@@ -52,12 +53,31 @@ WINDOW_START = 10  # the official perturbations start at control step 10
 PULSE_END = 15  # the force pulse: steps 10..15 inclusive
 
 
+def check_level(task_name: str, perturbation: str, level) -> float:
+    """``level`` as a float inside the range of the (task, perturbation) grid, else ValueError
+    (values between grid points are allowed)."""
+    try:
+        level = float(level)
+    except (TypeError, ValueError):
+        raise ValueError(f"level must be a number; got {level!r}") from None
+    grid = LEVELS[(task_name, perturbation)]
+    lo, hi = float(grid[0]), float(grid[-1])
+    if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
+        raise ValueError(
+            f"level {level} is outside the range [{lo:g}, {hi:g}] of {task_name}/{perturbation}"
+            f"; grid: {grid.tolist()}")
+    return level
+
+
 class Perturbation:
     """Base hook object. Subclasses set ``name`` and implement what they need."""
 
     name = ""
     #: options accepted by tasks.load for this perturbation, with their defaults
     OPTIONS: dict = {}
+    #: whether ``set_level`` can change the level of a built environment (the level does not
+    #: shape the compiled model)
+    level_settable = False
 
     def __init__(self, task, level: float):
         self._task = task
@@ -74,6 +94,16 @@ class Perturbation:
     def install(self, env) -> None:
         """Adds this perturbation's extra hooks to ``env`` (compiled once, never recompiled)."""
         del env
+
+    def set_level(self, physics, level: float) -> None:
+        """Changes the level of the built environment in place (``env.set_level`` calls it, and
+        validates ``level`` first). Episodes after the next reset are then exactly those of an
+        environment built at ``level``. Perturbations whose level shapes the compiled model
+        raise ValueError."""
+        del physics
+        raise ValueError(
+            f"the {self.name} perturbation's level shapes the compiled model, so it cannot be "
+            f"changed in a built environment; build one at level {level} with tasks.load")
 
     def is_active(self, step: int) -> bool:
         raise NotImplementedError
@@ -154,6 +184,18 @@ class BoxObstacle(composer.Entity):
         self._height = float(height)
         physics.model.geom_pos[self._geom_id] = self.geom_pos(self._height)
 
+    def move(self, physics, height: float) -> None:
+        """Moves the box of a compiled model to ``height`` and updates what the compiler derived
+        from its position, so the model equals one compiled at ``height``: the body's inertial
+        frame (the box's centre; the broad phase uses it) and, through ``mj_setConst``, the
+        constants computed at qpos0 (light/camera offsets from the centre of mass). mj_setConst
+        uses ``physics.data`` as scratch: reset the environment afterwards."""
+        self.set_height(physics, height)
+        model = physics.model
+        body = int(model.geom_bodyid[self._geom_id])
+        model.body_ipos[body] = model.geom_pos[self._geom_id]
+        mujoco.mj_setConst(model.ptr, physics.data.ptr)
+
     def after_compile(self, physics, random_state):
         del random_state
         self._geom_id = int(physics.bind(self._geom).element_id)
@@ -166,6 +208,7 @@ class BoxObstacle(composer.Entity):
 
 class ObstaclePerturbation(Perturbation):
     name = "obstacle"
+    level_settable = True  # the box is moved at run time; the model is not recompiled
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
@@ -176,6 +219,10 @@ class ObstaclePerturbation(Perturbation):
     @property
     def prop(self) -> BoxObstacle:
         return self._prop
+
+    def set_level(self, physics, level: float) -> None:
+        self._level = float(level)
+        self._prop.move(physics, self._level)
 
     def is_active(self, step: int) -> bool:
         del step
@@ -221,6 +268,7 @@ FORCE_MODES = ("pulse", "sustained")
 class ForcePerturbation(_WindowedPerturbation):
     name = "force"
     OPTIONS = {"mode": "pulse", "scale": None}
+    level_settable = True  # the level only sets the applied force
 
     def __init__(self, task, level: float, mode: str = "pulse", scale: float | None = None):
         super().__init__(task, level)
@@ -263,6 +311,11 @@ class ForcePerturbation(_WindowedPerturbation):
         env.add_extra_hook("before_step", self.before_step)
         self.after_compile(env.physics, env.random_state)
 
+    def set_level(self, physics, level: float) -> None:
+        del physics
+        self._level = float(level)
+        self._force = self._calibration.sign * self._scale * self._level
+
     def after_compile(self, physics, random_state):
         del random_state
         self._dof = int(physics.bind(self._joint).dofadr)
@@ -300,6 +353,7 @@ MOTOR_FAILURE_ACTUATORS = {
 
 class MotorPerturbation(_WindowedPerturbation):
     name = "motor"
+    level_settable = True  # the level only sets the window's length
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
@@ -317,6 +371,11 @@ class MotorPerturbation(_WindowedPerturbation):
         env.add_extra_hook("after_compile", self.after_compile)
         env.add_extra_hook("before_step", self.before_step)
         self.after_compile(env.physics, env.random_state)
+
+    def set_level(self, physics, level: float) -> None:
+        del physics
+        self._level = float(level)
+        self._last = WINDOW_START + int(round(self._level))
 
     def after_compile(self, physics, random_state):
         del random_state

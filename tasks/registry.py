@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from tasks import adversary as adversary_hooks
@@ -103,22 +101,17 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
     backend = opts.pop("backend")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
-    try:
-        level = float(level)
-    except (TypeError, ValueError):
-        raise ValueError(f"level must be a number; got {level!r}") from None
     if perturbation is None:
+        try:
+            level = float(level)
+        except (TypeError, ValueError):
+            raise ValueError(f"level must be a number; got {level!r}") from None
         if level != 0.0:
             raise ValueError(
                 f"level={level} given without a perturbation; choose one of "
                 f"{', '.join(PERTURBATIONS[name])}")
     else:
-        grid = perturbations.LEVELS[(name, perturbation)]
-        lo, hi = float(grid[0]), float(grid[-1])
-        if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
-            raise ValueError(
-                f"level {level} is outside the range [{lo:g}, {hi:g}] of {name}/{perturbation}"
-                f"; grid: {grid.tolist()}")
+        level = perturbations.check_level(name, perturbation, level)
     task = _TASK_CLASSES[name]()
     hook = None
     if perturbation is not None:

@@ -145,3 +145,59 @@ def test_reused_reseeded_envs_give_the_same_result_with_fewer_builds():
                                               seed=5)
     assert reused["per_level"] == fresh["per_level"]
     assert ReseedableEnv.built == 2 * 8  # one batch of max_batch=8 envs per level, reused
+
+
+class LevelSettableEnv(ReseedableEnv):
+    level_settable = True
+    moved = 0
+
+    def set_level(self, level):
+        self.level = level
+        LevelSettableEnv.moved += 1
+
+
+def test_envs_that_can_change_level_serve_every_level_with_the_same_result():
+    levels = [0.0, 1.0, 2.0]
+    fresh = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=LatentEchoPolicy(),
+                                             seed=5)
+    ReseedableEnv.built = LevelSettableEnv.moved = 0
+    reused = evaluation.evaluate_perturbation(LevelSettableEnv, levels,
+                                              policy=LatentEchoPolicy(), seed=5)
+    assert reused["per_level"] == fresh["per_level"]
+    assert ReseedableEnv.built == 8  # one batch of envs for the whole sweep
+    assert LevelSettableEnv.moved == 2 * 8  # moved to level 1, then to level 2
+
+
+def test_env_cache_moves_real_environments_across_levels_without_changing_results():
+    """tasks.load envs (cheetah force) reused across levels == envs built per episode."""
+    import functools
+
+    import tasks
+    from tasks.environment import FastEnvironment
+
+    def fresh_only(level, seed):  # the same environment, but the cache cannot reuse it
+        env = tasks.load("cheetah_goal", perturbation="force", level=level, seed=seed)
+        return type("NoReuse", (), {
+            "reset": env.reset, "step": env.step, "observation_spec": env.observation_spec,
+            "action_spec": env.action_spec})()
+
+    class ObsPolicy:  # acts on the observation so that episodes depend on the physics
+        num_latents = 2
+
+        def flatten(self, obs):
+            return np.concatenate([np.ravel(v) for v in obs.values()])
+
+        def act(self, obs, latents, deterministic=True):
+            return np.tanh(obs[:, :6] * (1.0 + latents[:, None]))
+
+    make = functools.partial(tasks.load, "cheetah_goal", perturbation="force")
+    levels = [300.0, 1900.0, 300.0]
+    cache = evaluation.EnvCache(lambda level, seed: make(level=level, seed=seed))
+    reused = [evaluation.evaluate_level(None, ObsPolicy(), lv, i, n_select=2, n_report=1,
+                                        cache=cache) for i, lv in enumerate(levels)]
+    assert cache.built == 4  # the 4 selection envs, built once, serve all three levels
+    assert all(isinstance(e, FastEnvironment) for pool in cache._free.values() for e in pool)
+    fresh = [evaluation.evaluate_level(fresh_only, ObsPolicy(), lv, i, n_select=2, n_report=1)
+             for i, lv in enumerate(levels)]
+    assert reused == fresh
+    assert reused[0]["select_means"] != reused[1]["select_means"]  # the level matters
