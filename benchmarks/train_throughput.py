@@ -15,9 +15,12 @@ Sections (``--sections``):
   ``--rounds``, and the ratio ours/SB3 (median of the per-round ratios).
 - ``parallel``: one training process alone, then two side by side (``ours-fp32``); prints each
   one's steps/s and the total of two over one.
+  Then the machine's own ceiling: a pure fp32 GEMM loop alone and two side by side.
 - ``eval``: ``smerl_dmc.evaluation.evaluate_perturbation`` on the ``force`` grid of the task with
   an untrained 2x256 agent, ``workers=2`` (5 selection + 5 report episodes per latent/level);
   prints env steps/s (wall) and per CPU-second of the workers.
+- ``profile`` (not in the default set): torch.profiler over 100 training steps of each trainer;
+  prints ms per step, the part spent in GEMMs, and the number of GEMM and aten calls per step.
 
 The device is ``DiversityConfig.device='auto'`` (CUDA when present); figures in
 docs/performance.md are CPU-only. Nothing is asserted: speed is not a test.
@@ -85,6 +88,8 @@ class SB3:
             "MlpPolicy", tasks.gym.make(task, seed=seed), learning_starts=LEARNING_STARTS,
             batch_size=256, buffer_size=200_000, train_freq=1, gradient_steps=1,
             policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0)
+        # No outputs (SB3's default logger makes a /tmp/SB3-<date> folder at every learn()).
+        self.model.set_logger(sb3.common.logger.Logger(folder=None, output_formats=[]))
 
     def warm_up(self) -> None:
         self.run(LEARNING_STARTS + 200)
@@ -139,9 +144,26 @@ def section_train(args) -> dict:
     return out
 
 
+def gemm_worker(seconds: float) -> dict:
+    """A pure 256x256x256 fp32 GEMM loop for ``seconds``: the machine's own ceiling for
+    GEMM-bound work run side by side (two vCPUs that share a physical core or its power budget
+    cannot give 2x)."""
+    x, w = torch.randn(256, 256), torch.randn(256, 256)
+    n, w0, c0 = 0, time.perf_counter(), time.process_time()
+    while time.perf_counter() - w0 < seconds:
+        for _ in range(20):
+            x @ w
+        n += 20
+    return dict(steps=n, wall=time.perf_counter() - w0, cpu=time.process_time() - c0)
+
+
 def worker_main(args) -> None:
-    """One training process for the parallel section: warm up, then train for --seconds."""
+    """One process of the parallel section: warm up, then train for --seconds (or, for
+    ``--worker gemm``, run the GEMM loop)."""
     torch.set_num_threads(1)
+    if args.worker == "gemm":
+        print(json.dumps(gemm_worker(args.seconds / 4)))
+        return
     trainer = make_trainer(args.worker, args.task)
     trainer.warm_up()
     steps, w0, c0 = 0, time.perf_counter(), time.process_time()
@@ -152,9 +174,9 @@ def worker_main(args) -> None:
     print(json.dumps(dict(steps=steps, wall=w, cpu=c)))
 
 
-def _spawn(args, n: int) -> list[dict]:
+def _spawn(args, n: int, worker: str = "ours-fp32") -> list[dict]:
     cmd = [sys.executable, os.path.abspath(__file__), "--task", args.task, "--worker",
-           "ours-fp32", "--seconds", str(args.seconds)]
+           worker, "--seconds", str(args.seconds)]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(n)]
     return [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
 
@@ -174,8 +196,47 @@ def section_parallel(args) -> dict:
     cpu2 = [r["steps"] / r["cpu"] for r in two]
     print(f"total of two / one:    {sum(rates2) / rate1:7.2f}x wall "
           f"({sum(cpu2) / cpu1:.2f}x per CPU-s: what two free cores would give)")
+    g1 = _spawn(args, 1, "gemm")[0]
+    g2 = _spawn(args, 2, "gemm")
+    gemm_ratio = sum(r["steps"] / r["wall"] for r in g2) / (g1["steps"] / g1["wall"])
+    flops = 2 * 256 ** 3 / 1e9
+    print(f"machine ceiling, a pure fp32 GEMM loop: alone {g1['steps'] / g1['wall'] * flops:.0f} "
+          f"GFLOP/s, side by side "
+          + " + ".join(f"{r['steps'] / r['wall'] * flops:.0f}" for r in g2)
+          + f" GFLOP/s: {gemm_ratio:.2f}x")
     return dict(one=rate1, two=rates2, ratio=sum(rates2) / rate1, cpu_one=cpu1, cpu_two=cpu2,
-                cpu_ratio=sum(cpu2) / cpu1)
+                cpu_ratio=sum(cpu2) / cpu1, gemm_ratio=gemm_ratio)
+
+
+GEMM_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def section_profile(args) -> dict:
+    """torch.profiler over 100 training steps of each trainer: time in GEMMs vs the rest."""
+    from torch.profiler import ProfilerActivity, profile
+
+    torch.set_num_threads(1)
+    print(f"\n[profile] {args.task}, 100 training steps each (torch.profiler, CPU); ms per step")
+    print(f"{'config':<10} {'ms/step':>8} {'GEMM ms':>8} {'rest ms':>8} {'GEMM calls':>11} "
+          f"{'aten calls':>11}")
+    out = {}
+    for name in ("ours-fp32", "ours-bf16", "sb3-sac"):
+        trainer = make_trainer(name, args.task)
+        trainer.warm_up()
+        trainer.run(200)
+        _, cpu = timed(trainer.run, 300)
+        with profile(activities=[ProfilerActivity.CPU]) as prof:
+            trainer.run(100)
+        events = prof.key_averages()
+        gemm = sum(e.self_cpu_time_total for e in events if e.key in GEMM_OPS) / 100 / 1e3
+        ms = cpu / 300 * 1e3  # unprofiled CPU time per step
+        out[name] = dict(
+            ms_per_step=ms, gemm_ms=gemm,
+            gemm_calls=sum(e.count for e in events if e.key in GEMM_OPS) / 100,
+            aten_calls=sum(e.count for e in events if e.key.startswith("aten::")) / 100)
+        print(f"{name:<10} {ms:>8.2f} {gemm:>8.2f} {ms - gemm:>8.2f} "
+              f"{out[name]['gemm_calls']:>11.0f} {out[name]['aten_calls']:>11.0f}")
+    return out
 
 
 def _untrained_policy(task: str):
@@ -219,7 +280,8 @@ def main() -> None:
     parser.add_argument("--eval-levels", type=int, default=0, help="0: the whole grid")
     parser.add_argument("--eval-batch", type=int, default=8,
                         help="max_batch of the evaluation's lock-step batches")
-    parser.add_argument("--sections", default="train,parallel,eval")
+    parser.add_argument("--sections", default="train,parallel,eval",
+                        help="comma-separated: train, parallel, eval, profile")
     parser.add_argument("--json", default="", help="also write the figures to this file")
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -233,7 +295,7 @@ def main() -> None:
     figures = {}
     for section in args.sections.split(","):
         figures[section] = {"train": section_train, "parallel": section_parallel,
-                            "eval": section_eval}[section](args)
+                            "eval": section_eval, "profile": section_profile}[section](args)
     load = os.getloadavg()
     print(f"\nload average after {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     figures["load_after"] = load

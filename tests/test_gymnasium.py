@@ -52,6 +52,8 @@ def test_sb3_sac_runs(name):
     env = tasks.gym.make(name, seed=0)
     model = sb3.SAC("MlpPolicy", env, learning_starts=8, batch_size=8,
                     policy_kwargs=dict(net_arch=[16, 16]), seed=0, device="cpu")
+    # (a logger with no outputs: SB3's default one makes a /tmp/SB3-<date> folder per learn())
+    model.set_logger(sb3.common.logger.Logger(folder=None, output_formats=[]))
     model.learn(32)
     action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
     assert env.action_space.contains(action)
