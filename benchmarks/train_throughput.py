@@ -22,7 +22,9 @@ Sections (``--sections``):
 - ``profile`` (not in the default set): torch.profiler over 100 training steps of each trainer;
   prints ms per step, the part spent in GEMMs, and the number of GEMM and aten calls per step.
 
-The device is ``DiversityConfig.device='auto'`` (CUDA when present); figures in
+``--device`` (default ``auto``: CUDA when present) applies to ours and SB3 alike; on a GPU
+machine ``--task walker_velocity --sections train`` gives the 1M-step walker time (the train
+table's last column: 10^6 / wall steps/s, in hours; CPU-s figures do not count GPU time). Figures in
 docs/performance.md are CPU-only. Nothing is asserted: speed is not a test.
 """
 
@@ -59,12 +61,12 @@ class Ours:
     """SMERL (K=5, discriminator trained every step; gate threshold never reached here, which
     changes no compute: the intrinsic reward is computed for every minibatch either way)."""
 
-    def __init__(self, task: str, bf16: bool, seed: int = 0):
+    def __init__(self, task: str, bf16: bool, seed: int = 0, device: str = "auto"):
         self.env = tasks.load(task, seed=seed)
         self.episode_steps = configs.EPISODE_STEPS[task]
         cfg = agents.method_config(
             "smerl", r_sac=1e6, bf16=bf16, learning_starts=LEARNING_STARTS, num_threads=1,
-            max_episode_steps=configs.EPISODE_STEPS[task], buffer_episodes=200, device="auto")
+            max_episode_steps=configs.EPISODE_STEPS[task], buffer_episodes=200, device=device)
         self.agent = agents.DiversityAgent(self.env.observation_spec(), self.env.action_spec(),
                                            cfg, seed=seed)
         self.loop = EnvironmentLoop(self.env, self.agent)
@@ -80,14 +82,14 @@ class Ours:
 class SB3:
     """Stable-Baselines3 SAC on the same task through tasks.gym (shimmy)."""
 
-    def __init__(self, task: str, seed: int = 0):
+    def __init__(self, task: str, seed: int = 0, device: str = "auto"):
         import stable_baselines3 as sb3
 
         import tasks.gym
         self.model = sb3.SAC(
             "MlpPolicy", tasks.gym.make(task, seed=seed), learning_starts=LEARNING_STARTS,
             batch_size=256, buffer_size=200_000, train_freq=1, gradient_steps=1,
-            policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device="cpu", verbose=0)
+            policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device=device, verbose=0)
         # No outputs (SB3's default logger makes a /tmp/SB3-<date> folder at every learn()).
         self.model.set_logger(sb3.common.logger.Logger(folder=None, output_formats=[]))
 
@@ -98,13 +100,14 @@ class SB3:
         self.model.learn(steps, reset_num_timesteps=False, log_interval=10**9)
 
 
-def make_trainer(name: str, task: str):
+def make_trainer(name: str, task: str, device: str = "auto"):
+    """``device``: "auto" (CUDA when present, for ours and SB3 alike), "cpu" or "cuda"."""
     if name == "ours-fp32":
-        return Ours(task, bf16=False)
+        return Ours(task, bf16=False, device=device)
     if name == "ours-bf16":
-        return Ours(task, bf16=True)
+        return Ours(task, bf16=True, device=device)
     if name == "sb3-sac":
-        return SB3(task)
+        return SB3(task, device=device)
     raise ValueError(name)
 
 
@@ -120,7 +123,7 @@ def section_train(args) -> dict:
     names = ["ours-fp32", "ours-bf16", "sb3-sac"]
     trainers = {}
     for name in names:
-        trainers[name] = make_trainer(name, args.task)
+        trainers[name] = make_trainer(name, args.task, args.device)
         trainers[name].warm_up()
     wall = {n: [] for n in names}
     cpu = {n: [] for n in names}
@@ -132,15 +135,16 @@ def section_train(args) -> dict:
     print(f"\n[train] {args.task}, 2x256, batch 256, 1 update/step, 1 thread; "
           f"{args.rounds} interleaved rounds of {args.burst} steps (median)")
     print(f"{'config':<10} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
-          f"{'x SB3 CPU':>10}")
+          f"{'x SB3 CPU':>10} {'1M steps, h':>12}")
     out = {}
     for name in names:
         rw = statistics.median(a / b for a, b in zip(wall[name], wall["sb3-sac"], strict=True))
         rc = statistics.median(a / b for a, b in zip(cpu[name], cpu["sb3-sac"], strict=True))
         out[name] = dict(wall=statistics.median(wall[name]), cpu=statistics.median(cpu[name]),
                          ratio_wall=rw, ratio_cpu=rc)
+        out[name]["hours_per_million_steps"] = 1e6 / out[name]["wall"] / 3600
         print(f"{name:<10} {out[name]['wall']:>13.1f} {out[name]['cpu']:>12.1f} {rw:>11.2f} "
-              f"{rc:>10.2f}")
+              f"{rc:>10.2f} {out[name]['hours_per_million_steps']:>12.1f}")
     return out
 
 
@@ -164,7 +168,7 @@ def worker_main(args) -> None:
     if args.worker == "gemm":
         print(json.dumps(gemm_worker(args.seconds / 4)))
         return
-    trainer = make_trainer(args.worker, args.task)
+    trainer = make_trainer(args.worker, args.task, args.device)
     trainer.warm_up()
     steps, w0, c0 = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - w0 < args.seconds:
@@ -176,7 +180,7 @@ def worker_main(args) -> None:
 
 def _spawn(args, n: int, worker: str = "ours-fp32") -> list[dict]:
     cmd = [sys.executable, os.path.abspath(__file__), "--task", args.task, "--worker",
-           worker, "--seconds", str(args.seconds)]
+           worker, "--seconds", str(args.seconds), "--device", args.device]
     procs = [subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True) for _ in range(n)]
     return [json.loads(p.communicate()[0].strip().splitlines()[-1]) for p in procs]
 
@@ -221,7 +225,7 @@ def section_profile(args) -> dict:
           f"{'aten calls':>11}")
     out = {}
     for name in ("ours-fp32", "ours-bf16", "sb3-sac"):
-        trainer = make_trainer(name, args.task)
+        trainer = make_trainer(name, args.task, args.device)
         trainer.warm_up()
         trainer.run(200)
         _, cpu = timed(trainer.run, 300)
@@ -274,6 +278,8 @@ def section_eval(args) -> dict:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--task", default="cheetah_goal")
+    parser.add_argument("--device", default="auto",
+                        help="auto (CUDA when present, ours and SB3 alike), cpu or cuda")
     parser.add_argument("--burst", type=int, default=250)
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--seconds", type=float, default=40.0)
@@ -290,7 +296,8 @@ def main() -> None:
         return
     load = os.getloadavg()
     print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch "
-          f"{torch.__version__}, device {agents.DiversityConfig().resolved_device()}, "
+          f"{torch.__version__}, device "
+          f"{agents.DiversityConfig(device=args.device).resolved_device()}, "
           f"load average before {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
     figures = {}
     for section in args.sections.split(","):
