@@ -53,13 +53,18 @@ WINDOW_START = 10  # the official perturbations start at control step 10
 PULSE_END = 15  # the force pulse: steps 10..15 inclusive
 
 
+def parse_level(level) -> float:
+    """``level`` as a float, else ValueError."""
+    try:
+        return float(level)
+    except (TypeError, ValueError):
+        raise ValueError(f"level must be a number; got {level!r}") from None
+
+
 def check_level(task_name: str, perturbation: str, level) -> float:
     """``level`` as a float inside the range of the (task, perturbation) grid, else ValueError
     (values between grid points are allowed)."""
-    try:
-        level = float(level)
-    except (TypeError, ValueError):
-        raise ValueError(f"level must be a number; got {level!r}") from None
+    level = parse_level(level)
     grid = LEVELS[(task_name, perturbation)]
     lo, hi = float(grid[0]), float(grid[-1])
     if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
@@ -286,7 +291,7 @@ class ForcePerturbation(_WindowedPerturbation):
                 raise ValueError(f"force scale must be a finite number (or None for the "
                                  f"calibrated {cal.scale}); got {scale!r}")
         self._scale = cal.scale if scale is None else scale
-        self._force = cal.sign * self._scale * self._level
+        self._apply_level(level)
         self._joint = task.robot.joint(cal.joint)
         self._dof = None
         self._qfrc = None
@@ -311,10 +316,13 @@ class ForcePerturbation(_WindowedPerturbation):
         env.add_extra_hook("before_step", self.before_step)
         self.after_compile(env.physics, env.random_state)
 
-    def set_level(self, physics, level: float) -> None:
-        del physics
+    def _apply_level(self, level: float) -> None:
         self._level = float(level)
         self._force = self._calibration.sign * self._scale * self._level
+
+    def set_level(self, physics, level: float) -> None:
+        del physics
+        self._apply_level(level)
 
     def after_compile(self, physics, random_state):
         del random_state
@@ -360,7 +368,7 @@ class MotorPerturbation(_WindowedPerturbation):
         names = MOTOR_FAILURE_ACTUATORS[task.task_name]
         self._names = names
         self._index = np.asarray([task.robot.actuator_index(n) for n in names], np.intp)
-        self._last = WINDOW_START + int(round(self._level))
+        self._apply_level(level)
         self._ctrl = None
 
     @property
@@ -372,10 +380,13 @@ class MotorPerturbation(_WindowedPerturbation):
         env.add_extra_hook("before_step", self.before_step)
         self.after_compile(env.physics, env.random_state)
 
-    def set_level(self, physics, level: float) -> None:
-        del physics
+    def _apply_level(self, level: float) -> None:
         self._level = float(level)
         self._last = WINDOW_START + int(round(self._level))
+
+    def set_level(self, physics, level: float) -> None:
+        del physics
+        self._apply_level(level)
 
     def after_compile(self, physics, random_state):
         del random_state

@@ -102,10 +102,7 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
     if perturbation is None:
-        try:
-            level = float(level)
-        except (TypeError, ValueError):
-            raise ValueError(f"level must be a number; got {level!r}") from None
+        level = perturbations.parse_level(level)
         if level != 0.0:
             raise ValueError(
                 f"level={level} given without a perturbation; choose one of "
