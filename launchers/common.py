@@ -147,10 +147,13 @@ def check_choice(kind: str, value: str, valid) -> str:
 
 
 def main_with_errors(main: Callable[[list[str]], None]) -> None:
-    """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2)."""
+    """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2); every
+    launcher takes flags only, so a positional argument is such an error."""
 
     def wrapped(argv):
         try:
+            if len(argv) > 1:
+                raise UserError(f"unexpected arguments: {' '.join(argv[1:])}")
             main(argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)

@@ -89,8 +89,7 @@ def define_flags() -> None:
 
 
 def main(argv):
-    if len(argv) > 1:
-        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.workdir:
         raise common.UserError("--workdir is required")
     if common.CONFIG_OVERRIDES:

@@ -57,8 +57,7 @@ def define_flags() -> None:
 
 
 def main(argv):
-    if len(argv) > 1:
-        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.runs or not FLAGS.out:
         raise common.UserError("--runs and --out are required")
     make(expand_runs(FLAGS.runs), FLAGS.out)

@@ -193,8 +193,7 @@ def define_flags() -> None:
 
 
 def main(argv):
-    if len(argv) > 1:
-        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
     summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,

@@ -757,8 +757,7 @@ def _interrupt(signum, frame):
 
 
 def main(argv):
-    if len(argv) > 1:
-        raise common.UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+    del argv  # (positional arguments are refused by common.main_with_errors)
     run_list, header = plan_from_flags(FLAGS)
     if FLAGS.dry_run:
         for run in run_list:
