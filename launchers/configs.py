@@ -55,7 +55,9 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
     c.total_steps = BUDGETS[task] * (RARL_BUDGET_FACTOR if method == "rarl" else 1)
     c.checkpoint_every = CHECKPOINT_EVERY[task]
     c.log_every = 1_000              # env steps between progress lines / interval rows
-    c.r_sac_episodes = 10            # deterministic episodes that measure R_SAC
+    c.final_episodes = 10            # deterministic episodes per latent in final.json
+    c.r_sac_episodes = 20            # fresh stochastic episodes per latent in final.json; for
+                                     # SAC seed 0 their mean is R_SAC (docs/protocol.md)
     c.agent = ml_collections.ConfigDict(agent_config(task, method))
     c.env = ml_collections.ConfigDict()  # extra tasks.load options for training
     c.eval = ml_collections.ConfigDict({

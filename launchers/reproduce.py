@@ -1,7 +1,8 @@
 """The paper's whole protocol for one task: ``python -m launchers.reproduce --task=nav2d``.
 
-1. train SAC (seed 0) and measure R_SAC: its mean deterministic return over
-   ``config.r_sac_episodes`` (10) episodes on the training task;
+1. train SAC (seed 0) and measure R_SAC: the mean return of its final policy in
+   ``config.r_sac_episodes`` (20) fresh stochastic episodes on the training task, the kind of
+   episode SMERL's gate judges (``runs.r_sac_record``; docs/protocol.md);
 2. train every method × seed (SMERL's threshold = R_SAC − ε, ε = eps_fraction·|R_SAC|), two runs
    side by side on two cores;
 3. evaluate every run on every perturbation of the task (few-shot selection, reference §4);
@@ -26,15 +27,9 @@ from launchers import common, configs, pool, runs
 
 FLAGS = flags.FLAGS
 
-# R_SAC: the SAC run's mean deterministic return over r_sac_episodes episodes (the paper's
-# protocol), or the mean return of its last 10 stochastic training episodes (the regime the gate
-# tests: SMERL's gate compares *training* episodes' returns with the threshold).
-R_SAC_SOURCES = {"deterministic": "mean deterministic return, config.r_sac_episodes episodes",
-                 "training": "mean return of the last 10 stochastic training episodes"}
-
 # Per task: demo budgets that finish the whole pipeline in about 10 minutes on 2 cores.
 DEMO = {
-    "nav2d": dict(total_steps=20_000, seeds=(0,), r_sac_from="training",
+    "nav2d": dict(total_steps=20_000, seeds=(0,),
                   methods=("sac", "sac_k", "diayn", "sac_diayn", "smerl"),
                   eval={}, record=("wall", 1.0)),
 }
@@ -57,11 +52,9 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         overrides = {"total_steps": p["total_steps"]}
         overrides.update({f"eval.{k}": v for k, v in p["eval"].items()})
         default_methods, default_seeds, rec = p["methods"], p["seeds"], p["record"]
-        r_sac_from = p["r_sac_from"]
     else:
         overrides, default_methods = {}, _default_methods()
         default_seeds, rec = PAPER_SEEDS, RECORD_LEVEL[task]
-        r_sac_from = "deterministic"
     methods = tuple(methods or default_methods)
     for m in methods:
         common.check_choice("method", m, configs.ALL_METHODS)
@@ -69,8 +62,7 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         seeds = tuple(int(s) for s in (seeds or default_seeds))
     except ValueError:
         raise common.UserError(f"--seeds must be integers, got {seeds}") from None
-    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec,
-            "r_sac_from": r_sac_from}
+    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec}
 
 
 def run_name(method: str, seed: int) -> str:
@@ -92,12 +84,10 @@ def _run_or_fail(jobs, parallel):
 
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
-              seeds=None, parallel: int | None = None, r_sac_from: str | None = None) -> dict:
+              seeds=None, parallel: int | None = None) -> dict:
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     p = plan(task, preset, methods, seeds)
-    r_sac_from = r_sac_from or p["r_sac_from"]
-    common.check_choice("R_SAC source", r_sac_from, list(R_SAC_SOURCES))
     os.makedirs(root, exist_ok=True)
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
@@ -108,18 +98,18 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     failed = _run_or_fail([train_job(root, task, "sac", 0, p["overrides"])], 1)
     if failed:
         raise common.UserError(f"SAC training failed; see {failed[0].log}")
-    sac_final = runs.read_final(os.path.join(root, run_name("sac", 0)))
-    r_sac = float(sac_final["latent_returns"][0] if r_sac_from == "deterministic"
-                  else sac_final["training_return"])
+    sac_dir = os.path.join(root, run_name("sac", 0))
     eps = configs.get_config(task, "smerl").agent.eps_fraction
-    common.atomic_write_json(os.path.join(root, "r_sac.json"), {
-        "task": task, "r_sac": r_sac, "eps_fraction": eps,
-        "threshold": r_sac - eps * abs(r_sac),
-        "source": r_sac_from, "definition": R_SAC_SOURCES[r_sac_from],
-        "deterministic_return": sac_final["latent_returns"][0],
-        "training_return": sac_final.get("training_return")})
-    print(f"R_SAC = {r_sac:.3f}; SMERL threshold = {r_sac - eps * abs(r_sac):.3f}",
-          file=sys.stderr)
+    record_ = runs.r_sac_record(runs.read_final(sac_dir), task, eps, sac_dir)
+    if record_["episodes"] < runs.R_SAC_MIN_EPISODES:
+        print(f"warning: R_SAC from {record_['episodes']} stochastic episodes (fewer than "
+              f"{runs.R_SAC_MIN_EPISODES}: config.r_sac_episodes was lowered)", file=sys.stderr)
+    r_sac = record_["r_sac"]
+    common.atomic_write_json(os.path.join(root, "r_sac.json"), record_)
+    print(f"R_SAC = {r_sac:.3f} (mean of {record_['episodes']} stochastic episodes; median "
+          f"{record_['stochastic_median']:.3f}, std {record_['stochastic_std']:.3f}; "
+          f"deterministic {record_['deterministic_return']:.3f}); SMERL threshold = "
+          f"{record_['threshold']:.3f}", file=sys.stderr)
 
     # 2. every method x seed
     stage(f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds")
@@ -188,8 +178,6 @@ def define_flags() -> None:
     flags.DEFINE_list("methods", None, "methods (default: the preset's)")
     flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
     flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
-    flags.DEFINE_enum("r_sac_from", None, list(R_SAC_SOURCES),
-                      "how R_SAC is read off the SAC run (default: the preset's)")
 
 
 def main(argv):
@@ -197,7 +185,7 @@ def main(argv):
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
     summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
-                        seeds=FLAGS.seeds, parallel=FLAGS.parallel, r_sac_from=FLAGS.r_sac_from)
+                        seeds=FLAGS.seeds, parallel=FLAGS.parallel)
     if summary["failed"]:
         sys.exit(1)
 

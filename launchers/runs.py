@@ -13,6 +13,7 @@ import json
 import os
 
 import ml_collections
+import numpy as np
 
 import agents
 import tasks
@@ -48,6 +49,40 @@ def read_final(workdir: str) -> dict:
                                f"run launchers.train --workdir={workdir} --resume")
     with open(final_path(workdir)) as f:
         return json.load(f)
+
+
+R_SAC_DEFINITION = ("mean return of the final SAC seed-0 policy in fresh stochastic episodes on "
+                    "the training task (final.json stochastic_episode_returns[0])")
+R_SAC_MIN_EPISODES = 20
+
+
+def r_sac_record(final: dict, task: str, eps_fraction: float, source: str) -> dict:
+    """R_SAC and what stands beside it in ``r_sac.json``, from a finished SAC run's final.json.
+
+    R_SAC is the mean return of the SAC policy's fresh *stochastic* episodes: SMERL's gate
+    compares the returns of stochastic training episodes with R_SAC − ε, so R_SAC is measured on
+    the same kind of episode (docs/protocol.md). The deterministic mean, the stochastic median
+    and the spread are recorded beside it."""
+    episodes = final.get("stochastic_episode_returns")
+    if not episodes:
+        raise common.UserError(
+            f"{source}: final.json has no stochastic_episode_returns (trained before R_SAC was "
+            "measured on stochastic episodes); retrain it, or pass R_SAC explicitly")
+    returns = np.asarray(episodes[0], dtype=float)
+    r_sac = float(returns.mean())
+    return {
+        "task": task, "r_sac": r_sac, "eps_fraction": float(eps_fraction),
+        "threshold": r_sac - float(eps_fraction) * abs(r_sac),
+        "definition": R_SAC_DEFINITION, "source": source,
+        "episodes": int(len(returns)),
+        "stochastic_median": float(np.median(returns)),
+        "stochastic_std": float(returns.std()),
+        "stochastic_min": float(returns.min()), "stochastic_max": float(returns.max()),
+        "stochastic_q25_q75": [float(q) for q in np.quantile(returns, [0.25, 0.75])],
+        "deterministic_return": float(final["latent_returns"][0]),
+        "training_return": final.get("training_return"),
+        "stochastic_returns": [float(r) for r in returns],
+    }
 
 
 def config_to_json(config: ml_collections.ConfigDict) -> dict:

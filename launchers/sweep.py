@@ -334,7 +334,8 @@ def read_r_sac(paths, tasks_in_sweep) -> dict:
             if cfg.get("method") != "sac":
                 raise common.UserError(f"{path} is a {cfg.get('method')} run, not a SAC run")
             final = runs.read_final(path)
-            task, value = cfg["task"], float(final["latent_returns"][0])
+            task = cfg["task"]
+            value = runs.r_sac_record(final, task, 0.0, path)["r_sac"]
         else:
             raise common.UserError(f"--r_sac_from={path}: neither a reproduce root (r_sac.json) "
                                    "nor a SAC run directory (config.json)")

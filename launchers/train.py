@@ -4,7 +4,9 @@ Writes ``DIR/config.json``, ``DIR/metrics.csv`` (one row per episode, ``row=epis
 log interval, ``row=interval``), TensorBoard events under ``DIR/tb`` when tensorboard is
 installed, ``DIR/checkpoints/latest.pt`` every ``config.checkpoint_every`` steps (the whole
 training state), and at the end ``checkpoints/policy.pt`` and ``final.json`` (each latent's
-deterministic return on the training task; for SAC the first is R_SAC).
+mean deterministic return on the training task over ``config.final_episodes`` episodes, and its
+returns in ``config.r_sac_episodes`` fresh stochastic episodes; for SAC seed 0 the stochastic
+mean is R_SAC, docs/protocol.md).
 
 ``--resume`` continues a killed run from its latest checkpoint, bit-identically on CPU; a finished
 run is not retrained. Override any config field with ``--config.X=...``, e.g.
@@ -84,14 +86,24 @@ def _format_eta(seconds: float) -> str:
         f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def latent_returns(config, agent, episodes: int) -> list[float]:
-    """Mean deterministic return of each latent on the unperturbed training task."""
+def latent_episode_returns(config, agent, episodes: int, *, deterministic: bool) -> np.ndarray:
+    """``[K, episodes]`` returns of every latent on the unperturbed training task: fresh episode
+    seeds (a phase of their own per mode), and for stochastic episodes the agent's evaluation
+    noise generator, so the numbers are reproducible."""
+    phase = evaluation.TRAIN_PHASE if deterministic else evaluation.R_SAC_PHASE
     cache = evaluation.EnvCache(runs.eval_env_factory(config, None))
     latents = [z for z in range(agent.num_latents) for _ in range(episodes)]
-    seeds = [evaluation.episode_seed(int(config.seed), 0, evaluation.TRAIN_PHASE, z, e)
+    seeds = [evaluation.episode_seed(int(config.seed), 0, phase, z, e)
              for z in range(agent.num_latents) for e in range(episodes)]
-    returns, _ = evaluation.run_episodes(cache, 0.0, agent, latents, seeds)
-    return [float(r) for r in returns.reshape(agent.num_latents, episodes).mean(axis=1)]
+    returns, _ = evaluation.run_episodes(cache, 0.0, agent, latents, seeds,
+                                         deterministic=deterministic)
+    return returns.reshape(agent.num_latents, episodes)
+
+
+def latent_returns(config, agent, episodes: int) -> list[float]:
+    """Mean deterministic return of each latent on the unperturbed training task."""
+    returns = latent_episode_returns(config, agent, episodes, deterministic=True)
+    return [float(r) for r in returns.mean(axis=1)]
 
 
 def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
@@ -172,10 +184,16 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
                                         "recent_returns": list(recent)})
     tb.close()
     checkpoint.save(runs.policy_checkpoint(workdir), runs.policy_state(agent))
-    returns = latent_returns(config, agent, int(config.r_sac_episodes))
+    returns = latent_returns(config, agent, int(config.final_episodes))
+    # Fresh stochastic episodes, the kind of episode SMERL's gate judges: for SAC seed 0 their
+    # mean is R_SAC (launchers/runs.py: r_sac_record).
+    stochastic = latent_episode_returns(config, agent, int(config.r_sac_episodes),
+                                        deterministic=False)
     final = {"env_steps": loop.env_steps, "episodes": loop.episodes,
              "latent_returns": returns, "mean_return": float(np.mean(returns)),
              "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
+             "stochastic_returns": [float(r) for r in stochastic.mean(axis=1)],
+             "stochastic_episode_returns": [[float(r) for r in row] for row in stochastic],
              # mean task return of the last (up to) 10 stochastic training episodes
              "training_return": float(np.mean(recent)) if recent else float("nan"),
              "threshold": getattr(agent, "threshold", None)}

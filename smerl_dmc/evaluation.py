@@ -37,6 +37,7 @@ import numpy as np
 SELECT_PHASE = 0
 REPORT_PHASE = 1
 TRAIN_PHASE = 2             # the end-of-training per-latent returns (launchers.train)
+R_SAC_PHASE = 3             # the end-of-training stochastic episodes (R_SAC's measurement)
 UNPERTURBED_LEVEL = 999_999  # level index of the unperturbed-task measurement
 
 
@@ -134,12 +135,15 @@ def rollout_batch(
 
 
 def run_episodes(cache: EnvCache, level: float, policy: Any, latents: Sequence[int],
-                 seeds: Sequence[int], max_batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
-    """One deterministic episode per (latent, seed), in lock-step batches of reused envs."""
+                 seeds: Sequence[int], max_batch: int = 8, *, deterministic: bool = True,
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """One episode per (latent, seed), in lock-step batches of reused envs (deterministic
+    actions unless ``deterministic=False``: then the policy's own sampling noise)."""
     returns, lengths = [], []
     for i in range(0, len(seeds), max_batch):
         envs = cache.get(level, seeds[i:i + max_batch])
-        r, n = rollout_batch(envs, policy, latents[i:i + max_batch])
+        r, n = rollout_batch(envs, policy, latents[i:i + max_batch],
+                             deterministic=deterministic)
         cache.release(level, envs)
         returns.append(r)
         lengths.append(n)

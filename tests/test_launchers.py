@@ -14,6 +14,7 @@ import pytest
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 TINY = {
     "total_steps": 600, "checkpoint_every": 200, "log_every": 200, "r_sac_episodes": 2,
+    "final_episodes": 2,
     "agent.learning_starts": 100, "agent.batch_size": 32, "eval.n_select": 1, "eval.n_report": 1,
     "eval.workers": 2,
 }
@@ -58,6 +59,31 @@ def test_train_writes_run_directory(trained):
     intervals = [r for r in rows if r["row"] == "interval"]
     assert [int(r["env_steps"]) for r in intervals] == [200, 400, 600]
     assert episodes and all(r["latent"] in {"0", "1", "2", "3", "4"} for r in episodes)
+
+
+def test_final_records_fresh_stochastic_episodes_and_r_sac_is_their_mean(trained):
+    from launchers import runs, train
+
+    final = json.load(open(os.path.join(trained, "final.json")))
+    stochastic = np.asarray(final["stochastic_episode_returns"])
+    assert stochastic.shape == (5, TINY["r_sac_episodes"])
+    np.testing.assert_allclose(final["stochastic_returns"], stochastic.mean(axis=1))
+    # Re-measured from the saved policy: the same numbers (seeded episodes and sampling noise),
+    # and they are not the deterministic episodes.
+    config = runs.load_run_config(trained)
+    again = train.latent_episode_returns(config, runs.load_policy(trained),
+                                         TINY["r_sac_episodes"], deterministic=False)
+    np.testing.assert_array_equal(again, stochastic)
+    det = train.latent_episode_returns(config, runs.load_policy(trained),
+                                       TINY["r_sac_episodes"], deterministic=True)
+    assert not np.array_equal(det, stochastic)
+    record = runs.r_sac_record(final, "nav2d", 0.05, trained)
+    assert record["r_sac"] == pytest.approx(stochastic[0].mean())
+    assert record["threshold"] == pytest.approx(record["r_sac"] - 0.05 * abs(record["r_sac"]))
+    assert record["stochastic_median"] == pytest.approx(np.median(stochastic[0]))
+    assert record["deterministic_return"] == final["latent_returns"][0]
+    with pytest.raises(Exception, match="stochastic_episode_returns"):
+        runs.r_sac_record({"latent_returns": [-7.0]}, "nav2d", 0.05, "old-run")
 
 
 def test_finished_run_is_not_retrained(trained):

@@ -441,6 +441,7 @@ def test_train_and_evaluate_a_tiny_rarl_run(tmp_path):
     wd = str(tmp_path / "rarl-s0")
     _launch("train", "--task=nav2d", "--method=rarl", "--seed=0", f"--workdir={wd}", config={
         "total_steps": 400, "checkpoint_every": 200, "log_every": 200, "r_sac_episodes": 1,
+        "final_episodes": 1,
         "agent.batch_size": 100, "eval.n_select": 1, "eval.n_report": 1, "eval.workers": 1})
     for name in ("config.json", "metrics.csv", "final.json", "checkpoints/latest.pt",
                  "checkpoints/policy.pt"):

@@ -17,6 +17,7 @@ from launchers import common, sweep
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A tiny nav2d SAC run: 2 episodes of 100 steps, updates from step 100, a checkpoint every 100.
 TINY = {"total_steps": 200, "checkpoint_every": 100, "log_every": 100, "r_sac_episodes": 1,
+        "final_episodes": 1,
         "agent.learning_starts": 100, "agent.batch_size": 32}
 TIMING = ("steps_per_second", "wall_time")
 
