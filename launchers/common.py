@@ -3,6 +3,10 @@
 Every launcher is one absl process. A user error (unknown task, method, perturbation or config
 key, a missing or foreign workdir) ends in one ``error: ...`` line naming what is valid and exit
 code 2, with nothing half-written (files are written to a temp name and renamed).
+
+No launcher ignores a ``--config.X``: the ones that train (train, sweep, reproduce) validate every
+override against the config of each run before anything runs, the others refuse any override in
+one line (``main_with_errors(..., config_overrides=False)``, the default).
 """
 
 from __future__ import annotations
@@ -106,6 +110,43 @@ def apply_overrides(config, overrides: dict[str, str]):
     return config
 
 
+def has_key(config, key: str) -> bool:
+    """Whether the dotted ``key`` names a field of ``config`` (a ConfigDict or a dict)."""
+    node = config
+    for part in key.split("."):
+        if not hasattr(node, "keys") or part not in node.keys():
+            return False
+        node = node[part]
+    return True
+
+
+def lookup(data, key: str):
+    """The value of a dotted ``key`` in nested dicts (KeyError when absent)."""
+    for part in key.split("."):
+        if not hasattr(data, "keys"):
+            raise KeyError(key)
+        data = data[part]
+    return data
+
+
+def check_saved_config(workdir: str, saved: dict, config, keys) -> None:
+    """Refuses ``workdir`` when its saved config.json differs from ``config`` in one of ``keys``
+    (the keys a command overrides; defaults changed in code since the run are not compared)."""
+    fresh = json.loads(config.to_json())
+    for key in sorted(keys):
+        try:
+            want = lookup(fresh, key)
+        except KeyError:
+            continue
+        try:
+            have = lookup(saved, key)
+        except KeyError:
+            have = "<missing>"
+        if have != want:
+            raise UserError(f"{workdir} was trained with config.{key}={have!r}, this command "
+                            f"asks for {want!r}; use another directory or the same value")
+
+
 def atomic_write_text(path: str, text: str) -> None:
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
@@ -146,14 +187,22 @@ def check_choice(kind: str, value: str, valid) -> str:
     return value
 
 
-def main_with_errors(main: Callable[[list[str]], None]) -> None:
+def main_with_errors(main: Callable[[list[str]], None], *,
+                     config_overrides: bool = False) -> None:
     """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2); every
-    launcher takes flags only, so a positional argument is such an error."""
+    launcher takes flags only, so a positional argument is such an error.
+
+    ``config_overrides``: whether this launcher uses ``CONFIG_OVERRIDES`` (and validates them);
+    a launcher that does not refuses any ``--config.X`` before ``main`` runs, naming the key."""
 
     def wrapped(argv):
         try:
             if len(argv) > 1:
                 raise UserError(f"unexpected arguments: {' '.join(argv[1:])}")
+            if CONFIG_OVERRIDES and not config_overrides:
+                name = os.path.splitext(os.path.basename(sys.argv[0]))[0]
+                raise UserError(f"{name} takes no --config overrides (got --config."
+                                f"{next(iter(CONFIG_OVERRIDES))}); use its flags")
             main(argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)

@@ -793,4 +793,4 @@ FLAGS = None
 
 if __name__ == "__main__":
     FLAGS = define_flags()
-    common.main_with_errors(main)
+    common.main_with_errors(main, config_overrides=True)

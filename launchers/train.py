@@ -227,9 +227,12 @@ def main(argv):
                 raise common.UserError(f"{workdir} holds a run with {name}={saved[name]!r}, "
                                        f"not {given!r}")
         config = runs.config_from_json(saved)
-        if common.CONFIG_OVERRIDES and not runs.is_finished(workdir):
+        if common.CONFIG_OVERRIDES:
             config = common.apply_overrides(config, common.CONFIG_OVERRIDES)
-            if runs.config_to_json(config) != saved:
+            if runs.is_finished(workdir):
+                # not retrained: the overrides must be what it was trained with
+                common.check_saved_config(workdir, saved, config, common.CONFIG_OVERRIDES)
+            elif runs.config_to_json(config) != saved:
                 raise common.UserError(f"{workdir} was started with another config; "
                                        "resume it without --config overrides")
     else:
@@ -247,4 +250,4 @@ def main(argv):
 
 if __name__ == "__main__":
     define_flags()
-    common.main_with_errors(main)
+    common.main_with_errors(main, config_overrides=True)

@@ -110,6 +110,60 @@ def test_evaluate_report_record_chain(trained, tmp_path):
     assert (out / "paths_nav2d_smerl-s0.png").exists()
 
 
+@pytest.fixture(scope="module")
+def trained_cheetah(tmp_path_factory):
+    """A tiny SAC run on cheetah_goal: no early terminations, so every evaluation episode lasts
+    500 steps, well past the force pulse (steps 10..15)."""
+    wd = str(tmp_path_factory.mktemp("runs") / "sac-s0")
+    launch("train", "--task=cheetah_goal", "--method=sac", "--seed=0", f"--workdir={wd}",
+           config={**TINY, "r_sac_episodes": 1})
+    return wd
+
+
+def test_force_modes_are_evaluated_each_into_its_own_file(trained_cheetah):
+    wd = trained_cheetah
+    for condition in ("force_pulse", "force_sustained"):
+        launch("evaluate", f"--workdir={wd}", f"--perturbation={condition}")
+    pulse = json.load(open(os.path.join(wd, "eval", "force_pulse.json")))
+    sustained = json.load(open(os.path.join(wd, "eval", "force_sustained.json")))
+    assert not os.path.exists(os.path.join(wd, "eval", "force.json"))
+    assert (pulse["condition"], pulse["perturbation"]) == ("force_pulse", "force")
+    assert (sustained["condition"], sustained["perturbation"]) == ("force_sustained", "force")
+    assert pulse["perturbation_options"]["mode"] == "pulse"
+    assert sustained["perturbation_options"]["mode"] == "sustained"
+    assert pulse["levels"] == sustained["levels"] == list(np.arange(100.0, 1901.0, 100.0))
+    for p, s in zip(pulse["per_level"], sustained["per_level"], strict=True):
+        # same seeds, every episode runs its 500 steps: identical up to step 15, then the
+        # sustained torque keeps acting, so every selection episode's return must differ
+        assert p["select_seeds"] == s["select_seeds"]
+        assert p["env_steps"] == s["env_steps"] == 500 * 2
+        assert np.all(np.asarray(p["select_returns"]) != np.asarray(s["select_returns"]))
+    # the unperturbed reference does not depend on the condition
+    assert pulse["unperturbed_select_means"] == sustained["unperturbed_select_means"]
+
+
+def test_evaluation_conditions_resolve_and_unknown_ones_are_refused(trained_cheetah):
+    from launchers import evaluate, runs
+
+    config = runs.load_run_config(trained_cheetah)
+    every = ["obstacle", "force_pulse", "force_sustained", "motor"]
+    assert list(config.eval.perturbations) == every
+    assert evaluate.selected_conditions(config, None) == every
+    assert evaluate.selected_conditions(config, "all") == every
+    assert evaluate.selected_conditions(config, "force") == ["force_pulse"]
+    config.eval.force_mode = "sustained"  # the plain name follows the run's force mode
+    assert evaluate.selected_conditions(config, "force") == ["force_sustained"]
+    config.eval.perturbations = ("obstacle", "force", "motor")  # an older run's config
+    assert evaluate.selected_conditions(config, None) == ["obstacle", "force_sustained", "motor"]
+    proc = launch("evaluate", f"--workdir={trained_cheetah}", "--perturbation=force_gentle",
+                  check=False)
+    lines = [line for line in proc.stderr.strip().splitlines() if line]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("error: unknown evaluation condition 'force_gentle'")
+    assert "valid: obstacle, force_pulse, force_sustained, motor" in lines[0]
+    assert not os.path.exists(os.path.join(trained_cheetah, "eval", "force_gentle.json"))
+
+
 def test_resume_after_kill_equals_straight_run(tmp_path):
     config = {**TINY, "total_steps": 1000, "agent.r_sac": -10.0}
     straight = str(tmp_path / "straight")
@@ -166,6 +220,39 @@ def test_bad_evaluate_and_report_inputs(tmp_path, trained):
     proc = launch("evaluate", f"--workdir={foreign}", check=False)
     assert proc.returncode == 2 and "foreign" in proc.stderr
     proc = launch("evaluate", f"--workdir={trained}", "--perturbation=obstacle", check=False)
-    assert proc.returncode == 2 and "valid: wall" in proc.stderr
+    assert proc.returncode == 2 and "unknown evaluation condition 'obstacle'" in proc.stderr
+    assert "valid: wall" in proc.stderr
     proc = launch("report", f"--runs={foreign}", f"--out={tmp_path}/r", check=False)
     assert proc.returncode == 2 and not (tmp_path / "r").exists()
+
+
+# --config overrides: validated and forwarded, or refused in one line; never ignored.
+
+def one_line_error(proc):
+    lines = [line for line in proc.stderr.strip().splitlines() if line]
+    assert proc.returncode == 2 and lines and lines[-1].startswith("error: "), proc.stderr
+    return lines[-1]
+
+
+@pytest.mark.parametrize("module, args", [
+    ("record", ["--workdir=WD"]),
+    ("report", ["--runs=WD", "--out=OUT"]),
+    ("evaluate", ["--workdir=WD"]),
+])
+def test_launchers_without_config_refuse_overrides(trained, tmp_path, module, args):
+    args = [a.replace("WD", trained).replace("OUT", str(tmp_path / "out")) for a in args]
+    before = sorted(os.listdir(trained))
+    proc = launch(module, *args, "--config.eval.n_select=3", check=False)
+    line = one_line_error(proc)
+    assert f"{module} takes no --config overrides (got --config.eval.n_select)" in line
+    assert sorted(os.listdir(trained)) == before and not (tmp_path / "out").exists()
+
+
+def test_train_refuses_other_overrides_for_a_finished_run(trained):
+    proc = launch("train", f"--workdir={trained}", "--config.total_steps=999", check=False)
+    assert "was trained with config.total_steps=600, this command asks for 999" in \
+        one_line_error(proc)
+    proc = launch("train", f"--workdir={trained}", "--config.total_step=600", check=False)
+    assert "unknown config key config.total_step" in one_line_error(proc)
+    same = launch("train", f"--workdir={trained}", "--config.total_steps=600")
+    assert "already trained" in same.stderr
