@@ -6,7 +6,16 @@
 Reads ``RUNS/{task}-{fp32,bf16}-s{seed}/metrics.csv`` (``launchers.train`` output), writes one
 CSV per run (``env_steps, task_return`` of every finished episode) to ``--out`` and one figure:
 per task, the mean over seeds of the episode return in bins of ``--bins`` env steps, with the
-seeds' range shaded.
+seeds' range shaded. ``--from_csv`` plots the CSVs already in ``--out`` instead (``RUNS`` then
+only supplies each run's ``config.json``), e.g. the committed ones:
+
+    python benchmarks/learning_curves.py --from_csv --runs results/curves/runs \
+        --out results/curves --figure docs/img/bf16_learning_curves.png
+
+Each panel's title says what was trained: for SMERL runs, how often the gate was open, i.e. the
+fraction of episodes whose task return reached the threshold R_SAC − ε (their transitions get the
+diversity bonus). With the gate shut in every episode the SMERL agent's update is SAC-K's: the
+task reward only, K latents, the discriminator trained but never in the reward.
 """
 
 from __future__ import annotations
@@ -14,6 +23,7 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
+import json
 import os
 import re
 
@@ -35,6 +45,25 @@ def read_run(path: str) -> np.ndarray:
     return np.array(rows).reshape(-1, 2)
 
 
+def gate_label(runs: list[tuple[dict, np.ndarray]]) -> str:
+    """What a task's runs trained, from their config.json and episode returns."""
+    methods = {cfg["method"] for cfg, _ in runs}
+    if methods != {"smerl"}:
+        return ", ".join(sorted(methods))
+    fractions = []
+    for cfg, curve in runs:
+        agent = cfg["agent"]
+        threshold = agent.get("threshold")
+        if threshold is None:
+            r_sac = float(agent["r_sac"])
+            threshold = r_sac - float(agent["eps_fraction"]) * abs(r_sac)
+        fractions.append(float(np.mean(curve[:, 1] >= float(threshold))))
+    if max(fractions) == 0.0:
+        return "SMERL agent, gate shut in every episode (= SAC-K update)"
+    return (f"SMERL, gate open in {100 * min(fractions):.0f}-{100 * max(fractions):.0f}% "
+            "of episodes")
+
+
 def binned(curve: np.ndarray, edges: np.ndarray) -> np.ndarray:
     idx = np.digitize(curve[:, 0], edges[1:-1])
     return np.array([curve[idx == i, 1].mean() if np.any(idx == i) else np.nan
@@ -50,20 +79,31 @@ def main() -> None:
     parser.add_argument("--symlog", default="nav2d", help="tasks plotted on a symlog y axis")
     parser.add_argument("--tail", default="nav2d=5000,cheetah_goal=2000",
                         help="summary: mean episode return over each run's last N env steps")
+    parser.add_argument("--from_csv", action="store_true",
+                        help="plot the CSVs in --out (RUNS supplies only each run's config.json)")
     args = parser.parse_args()
     bins = {k: int(v) for k, v in (item.split("=") for item in args.bins.split(","))}
     tails = {k: int(v) for k, v in (item.split("=") for item in args.tail.split(","))}
     runs: dict[str, dict[str, list[np.ndarray]]] = {}
+    configs: dict[str, list[tuple[dict, np.ndarray]]] = {}
     os.makedirs(args.out, exist_ok=True)
     for path in sorted(glob.glob(os.path.join(args.runs, "*"))):
         m = PATTERN.match(os.path.basename(path))
-        if not m or not os.path.exists(os.path.join(path, "metrics.csv")):
-            continue
-        curve = read_run(path)
-        name = f"{m['task']}_{m['prec']}_s{m['seed']}.csv"
-        np.savetxt(os.path.join(args.out, name), curve, delimiter=",",
-                   header="env_steps,task_return", comments="", fmt=["%d", "%.6g"])
+        name = f"{m['task']}_{m['prec']}_s{m['seed']}.csv" if m else ""
+        if args.from_csv:
+            if not m or not os.path.exists(os.path.join(args.out, name)):
+                continue
+            curve = np.loadtxt(os.path.join(args.out, name), delimiter=",",
+                               skiprows=1).reshape(-1, 2)
+        else:
+            if not m or not os.path.exists(os.path.join(path, "metrics.csv")):
+                continue
+            curve = read_run(path)
+            np.savetxt(os.path.join(args.out, name), curve, delimiter=",",
+                       header="env_steps,task_return", comments="", fmt=["%d", "%.6g"])
         runs.setdefault(m["task"], {}).setdefault(m["prec"], []).append(curve)
+        with open(os.path.join(path, "config.json")) as f:
+            configs.setdefault(m["task"], []).append((json.load(f), curve))
     task_names = sorted(runs)
     fig, axes = plt.subplots(1, len(task_names), figsize=(5.5 * len(task_names), 4),
                              squeeze=False)
@@ -85,7 +125,9 @@ def main() -> None:
                   f"{np.round(finals, 2).tolist()}, mean {np.mean(finals):.2f}")
         if task in args.symlog.split(","):
             ax.set_yscale("symlog", linthresh=10)
-        ax.set_title(f"{task}: SMERL, episode task return")
+        label = gate_label(configs[task])
+        print(f"{task}: {label}")
+        ax.set_title(f"{task}: {label}\nepisode task return", fontsize=10)
         ax.set_xlabel("env steps")
         ax.set_ylabel(f"mean return per {width}-step bin")
         ax.legend()
