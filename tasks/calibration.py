@@ -28,11 +28,18 @@ official code (the dm hopper's knee axis is flipped: +y, range 5..150 deg).
 
 Healthy thresholds. For walker and hopper: torso height and pitch just after reset (standing)
 and after 3 s of zero control (fallen), and the task's ``healthy()`` in both states.
+
+Robot sizes and differences. Each robot's hip height above its foot sole (the lowest point of
+the foot's geoms) at the standing reset pose (qpos0, limited joints clipped into range, forward
+kinematics), in this package's dm model and in the Gym model, and their ratio: the factor that
+scales the hopper obstacle grid (``perturbations.OBSTACLE_SIZE_SCALE``). Also each model's
+physics timestep, integrator, total mass, actuators and gears, for docs/tasks.md.
 """
 
 from __future__ import annotations
 
 import copy
+import math
 import os
 
 import mujoco
@@ -112,6 +119,93 @@ def _dm_model(name: str):
     return physics.model.ptr, dof, rootz, robot.spec.substeps
 
 
+#: per task: (dm hip joint, dm foot body, Gym hip joint, Gym foot body): the standing leg
+#: (walker: the right one; cheetah: the back one)
+SIZE_LANDMARKS = {
+    "cheetah_goal": ("bthigh", "bfoot", "bthigh", "bfoot"),
+    "walker_velocity": ("right_hip", "right_foot", "thigh_joint", "foot"),
+    "hopper_velocity": ("hip", "foot", "thigh_joint", "foot"),
+}
+_INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}
+
+
+def _lowest_z(model, data, body: int) -> float:
+    """The lowest world z of ``body``'s geoms (capsules, spheres, boxes; else the bounding
+    sphere)."""
+    low = math.inf
+    for g in range(model.ngeom):
+        if model.geom_bodyid[g] != body:
+            continue
+        z = data.geom_xpos[g][2]
+        size = model.geom_size[g]
+        mat = data.geom_xmat[g].reshape(3, 3)
+        kind = int(model.geom_type[g])
+        if kind in (int(mujoco.mjtGeom.mjGEOM_CAPSULE), int(mujoco.mjtGeom.mjGEOM_CYLINDER)):
+            r = size[0] if kind == int(mujoco.mjtGeom.mjGEOM_CAPSULE) else 0.0
+            low = min(low, z - abs(mat[2, 2]) * size[1] - r)
+        elif kind == int(mujoco.mjtGeom.mjGEOM_SPHERE):
+            low = min(low, z - size[0])
+        elif kind == int(mujoco.mjtGeom.mjGEOM_BOX):
+            low = min(low, z - float(np.abs(mat[2]) @ size))
+        else:
+            low = min(low, z - model.geom_rbound[g])
+    return float(low)
+
+
+def _standing(model):
+    data = mujoco.MjData(model)
+    data.qpos[:] = _rest_qpos(model)
+    mujoco.mj_forward(model, data)
+    return data
+
+
+def _model_summary(model, prefix: str, hip: str, foot: str, substeps: int,
+                   torso: str = "torso") -> dict:
+    data = _standing(model)
+    jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, prefix + hip)
+    bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + foot)
+    tid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, prefix + torso)
+    if min(jid, bid, tid) < 0:
+        raise ValueError(f"landmarks {hip!r}/{foot!r}/{torso!r} not found in the model")
+    sole = _lowest_z(model, data, bid)
+    actuators = []
+    for a in range(model.nu):
+        joint = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, model.actuator_trnid[a][0])
+        actuators.append((joint[len(prefix):], float(model.actuator_gear[a][0])))
+    robot_root = int(model.body_rootid[tid])
+    dofs = [d for d in range(model.nv) if model.body_rootid[model.dof_bodyid[d]] == robot_root
+            and model.jnt_type[model.dof_jntid[d]] == int(mujoco.mjtJoint.mjJNT_HINGE)
+            and model.dof_jntid[d] != mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT,
+                                                        prefix + "rooty")]
+    return {
+        "hip_height": float(data.xanchor[jid][2]) - sole,
+        "sole_z": sole,
+        "torso_z": float(data.xpos[tid][2]),
+        "mass": float(model.body_subtreemass[robot_root]),
+        "timestep": float(model.opt.timestep),
+        "substeps": int(substeps),
+        "control_dt": float(model.opt.timestep) * substeps,
+        "integrator": _INTEGRATORS.get(int(model.opt.integrator), str(model.opt.integrator)),
+        "actuators": actuators,
+        "armature": sorted({round(float(model.dof_armature[d]), 4) for d in dofs}),
+        "damping": sorted({round(float(model.dof_damping[d]), 4) for d in dofs}),
+    }
+
+
+def robot_sizes(name: str) -> dict:
+    """The dm and Gym models of a task's robot side by side, and their hip-height ratio."""
+    dm_hip, dm_foot, gym_hip, gym_foot = SIZE_LANDMARKS[name]
+    env = tasks.load(name, seed=0)
+    robot = env.task.robot
+    dm = _model_summary(env.physics.model.ptr, robot.spec.name + "/", dm_hip, dm_foot,
+                        robot.spec.substeps)
+    xml, frame_skip = GYM_MODELS[name]
+    gm = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), xml))
+    gym = _model_summary(gm, "", gym_hip, gym_foot, frame_skip)
+    return {"task": name, "dm": dm, "gym": gym, "ratio": dm["hip_height"] / gym["hip_height"],
+            "configured_scale": perturbations.OBSTACLE_SIZE_SCALE[name]}
+
+
 def calibrate(name: str, protocol: str = "air") -> dict:
     """Gym and dm angle changes over the level grid; the fitted scale (see module doc)."""
     grid = tasks.levels(name, "force")
@@ -172,6 +266,25 @@ def main():
                       f"{ratio[i]:.2f} |")
             print(f"| {name} | | | | all {len(ratio)} levels | | | | "
                   f"{ratio.min():.2f}..{ratio.max():.2f} |")
+    print("\n## Robot sizes (standing reset pose) and differences, dm / Gym\n")
+    print("| task | hip above sole (m) | ratio (configured obstacle scale) | torso z | mass (kg) "
+          "| physics dt x substeps, integrator | actuators: gear | armature | damping |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name in ("cheetah_goal", "walker_velocity", "hopper_velocity"):
+        r = robot_sizes(name)
+        dm, gym = r["dm"], r["gym"]
+
+        def both(fmt, key, dm=dm, gym=gym):
+            return f"{fmt(dm[key])} / {fmt(gym[key])}"
+
+        print(f"| {name} | {dm['hip_height']:.3f} / {gym['hip_height']:.3f} | {r['ratio']:.3f} "
+              f"({r['configured_scale']}) | {both('{:.3f}'.format, 'torso_z')} | "
+              f"{both('{:.2f}'.format, 'mass')} | "
+              f"{dm['timestep']:g} x {dm['substeps']}, {dm['integrator']} / "
+              f"{gym['timestep']:g} x {gym['substeps']}, {gym['integrator']} | "
+              f"{', '.join(f'{j} {g:g}' for j, g in dm['actuators'])} / "
+              f"{', '.join(f'{j} {g:g}' for j, g in gym['actuators'])} | "
+              f"{both(str, 'armature')} | {both(str, 'damping')} |")
     print("\n## Healthy thresholds (torso z, pitch, healthy)\n")
     for name in ("walker_velocity", "hopper_velocity"):
         r = healthy_check(name)

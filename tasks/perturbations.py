@@ -36,10 +36,17 @@ def _grid(start, stop, step):
     return np.round(start + step * np.arange(n), 6)
 
 
+#: obstacle heights are the paper's times the robot's size against Gym's: the hip's height
+#: above the foot sole at the standing reset pose, dm / Gym (``python -m tasks.calibration``):
+#: hopper 0.7036 / 1.0100 m = 0.697; walker 1.0000 / 1.0100 = 0.990 and cheetah 0.6238 / 0.6236
+#: = 1.000 are the same size within a grid step, so their grids are the paper's.
+OBSTACLE_SIZE_SCALE = {"cheetah_goal": 1.0, "walker_velocity": 1.0, "hopper_velocity": 0.697}
+
 LEVELS = {
     ("cheetah_goal", "obstacle"): _grid(0.0, 0.55, 0.05),
     ("walker_velocity", "obstacle"): _grid(0.0, 0.575, 0.025),
-    ("hopper_velocity", "obstacle"): _grid(0.0, 0.575, 0.025),
+    ("hopper_velocity", "obstacle"): np.round(
+        OBSTACLE_SIZE_SCALE["hopper_velocity"] * _grid(0.0, 0.575, 0.025), 6),
     ("cheetah_goal", "force"): _grid(100.0, 1900.0, 100.0),
     ("walker_velocity", "force"): _grid(10.0, 190.0, 10.0),
     ("hopper_velocity", "force"): _grid(10.0, 190.0, 10.0),
@@ -351,11 +358,14 @@ class ForcePerturbation(_WindowedPerturbation):
 # Motor failure
 # --------------------------------------------------------------------------------------------
 
-#: the official code's zeroed actuators, by dm actuator name
+#: the zeroed actuators, by dm actuator name, leaving each robot what the official code leaves
+#: it: cheetah bfoot and fthigh; walker the right ankle and the left leg; hopper only its foot
+#: (official: thigh and knee zeroed of thigh, knee, foot; the dm hopper's extra waist motor is
+#: zeroed too, so the ankle is all it keeps)
 MOTOR_FAILURE_ACTUATORS = {
-    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5]
-    "walker_velocity": ("right_hip", "right_knee"),  # [0, 1]
-    "hopper_velocity": ("hip", "knee"),  # official thigh, knee = dm [1, 2] (dm has a waist)
+    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5], as official
+    "walker_velocity": ("right_hip", "right_knee"),  # [0, 1], as official
+    "hopper_velocity": ("waist", "hip", "knee"),  # [0, 1, 2]: the ankle (foot) remains
 }
 
 

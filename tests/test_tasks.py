@@ -59,9 +59,12 @@ def test_registry_names_and_level_grids():
         assert tasks.PERTURBATIONS[name] == ("obstacle", "force", "motor")
     g = tasks.levels("cheetah_goal", "obstacle")
     assert len(g) == 12 and g[0] == 0.0 and g[-1] == 0.55
+    g = tasks.levels("walker_velocity", "obstacle")
+    assert len(g) == 24 and g[0] == 0.0 and g[-1] == 0.575
+    # the hopper's: the paper's grid times the dm/Gym size ratio (test_hopper_obstacle_grid_...)
+    np.testing.assert_allclose(tasks.levels("hopper_velocity", "obstacle"),
+                               0.697 * np.arange(24) * 0.025, atol=1e-6)
     for name in ("walker_velocity", "hopper_velocity"):
-        g = tasks.levels(name, "obstacle")
-        assert len(g) == 24 and g[0] == 0.0 and g[-1] == 0.575
         np.testing.assert_array_equal(tasks.levels(name, "force"), np.arange(10, 191, 10))
     np.testing.assert_array_equal(tasks.levels("cheetah_goal", "force"),
                                   np.arange(100, 1901, 100))
@@ -558,7 +561,9 @@ def test_motor_failure_zeroes_exactly_those_ctrl_entries_in_window(name, level):
     if name == "cheetah_goal":
         assert index.tolist() == [0, 1, 4, 5]
     if name == "hopper_velocity":
-        assert index.tolist() == [1, 2]  # hip, knee (dm index 0 is the waist)
+        # the official hopper keeps only its foot motor: waist, hip, knee zeroed, ankle kept
+        assert list(idx) == ["waist", "hip", "knee"] and index.tolist() == [0, 1, 2]
+        assert names[3].endswith("/ankle")
     env.reset()
     last = 10 + int(level)
     for step, a in enumerate(random_actions(env, last + 5, seed=1) + 0.01, start=1):
@@ -615,6 +620,32 @@ def test_tall_obstacle_blocks_a_scripted_push(name, force):
     wall_x = tasks.OBSTACLE_X[name]
     assert free > wall_x + 3.0
     assert blocked < wall_x + 0.5
+
+
+def test_obstacle_grid_top_relative_to_hip_height_matches_the_papers():
+    """The dm hopper is smaller than Gym's, so its grid is scaled by the measured size ratio
+    (hip above foot sole at the standing pose): its top level then sits at the same fraction of
+    hip height as the paper's 0.575 m on the Gym hopper. Walker and cheetah are the same size
+    (ratio within 1%), so their grids are the paper's."""
+    pytest.importorskip("gymnasium")
+    from tasks import calibration
+
+    paper_top = {"cheetah_goal": 0.55, "walker_velocity": 0.575, "hopper_velocity": 0.575}
+    for name in LOCOMOTION:
+        sizes = calibration.robot_sizes(name)
+        dm_hip, gym_hip = sizes["dm"]["hip_height"], sizes["gym"]["hip_height"]
+        scale = tasks.OBSTACLE_SIZE_SCALE[name]
+        top = float(tasks.levels(name, "obstacle")[-1])
+        assert top == pytest.approx(scale * paper_top[name], abs=1e-6)
+        tolerance = 0.002 if name == "hopper_velocity" else 0.015  # walker: 1.000 vs 1.010 m
+        assert top / dm_hip == pytest.approx(paper_top[name] / gym_hip, rel=tolerance)
+        if name == "hopper_velocity":
+            assert dm_hip == pytest.approx(0.704, abs=1e-3)
+            assert gym_hip == pytest.approx(1.010, abs=1e-3)
+            assert scale == pytest.approx(sizes["ratio"], abs=5e-4)
+            assert paper_top[name] / dm_hip > 0.8  # unscaled, the top would be 82% of the hip
+        else:
+            assert scale == 1.0 and abs(sizes["ratio"] - 1.0) < 0.01
 
 
 def test_obstacle_height_is_moved_without_recompiling():
