@@ -32,6 +32,57 @@ TASK_AGENT = {
 CHECKPOINT_EVERY = {"nav2d": 5_000, "cheetah_goal": 20_000, "walker_velocity": 50_000,
                     "hopper_velocity": 50_000}
 RARL_BUDGET_FACTOR = 5  # the paper trains RARL for 5x the env steps of SAC
+
+# Evaluation conditions: per task, condition name -> (perturbation, tasks.load options). Each
+# condition is evaluated over the perturbation's level grid into eval/<name>.json; reproduce and
+# `launchers.evaluate --perturbation=all` evaluate all of them, in this order. The force test
+# runs in both modes: the paper's pulse (steps 10..15) and the sustained torque the official code
+# effectively applied (docs/tasks.md).
+EVAL_CONDITIONS = {
+    "nav2d": {
+        "wall": ("wall", {"layout": "center"}),
+    },
+    "cheetah_goal": {
+        "obstacle": ("obstacle", {}),
+        "force_pulse": ("force", {"mode": "pulse"}),
+        "force_sustained": ("force", {"mode": "sustained"}),
+        "motor": ("motor", {}),
+    },
+    "walker_velocity": {
+        "obstacle": ("obstacle", {}),
+        "force_pulse": ("force", {"mode": "pulse"}),
+        "force_sustained": ("force", {"mode": "sustained"}),
+        "motor": ("motor", {}),
+    },
+    "hopper_velocity": {
+        "obstacle": ("obstacle", {}),
+        "force_pulse": ("force", {"mode": "pulse"}),
+        "force_sustained": ("force", {"mode": "sustained"}),
+        "motor": ("motor", {}),
+    },
+}
+
+
+def eval_conditions(task: str) -> dict[str, tuple[str, dict]]:
+    """The task's evaluation conditions, ``{name: (perturbation, options)}`` (a copy)."""
+    if task not in EVAL_CONDITIONS:
+        raise ValueError(f"unknown task {task!r}; valid: {', '.join(EVAL_CONDITIONS)}")
+    return {name: (pert, dict(opts)) for name, (pert, opts) in EVAL_CONDITIONS[task].items()}
+
+
+def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
+    """The evaluation condition ``name`` stands for: a condition name is itself; the plain
+    perturbation name ``force`` is an alias of ``force_<force_mode>`` (a run's
+    ``config.eval.force_mode``). Anything else raises ValueError naming the valid choices."""
+    conditions = eval_conditions(task)
+    if name in conditions:
+        return name
+    alias = f"force_{force_mode}"
+    if name == "force" and alias in conditions:
+        return alias
+    hint = f" (or force = {alias})" if alias in conditions else ""
+    raise ValueError(f"unknown evaluation condition {name!r} for {task}; valid: "
+                     f"{', '.join(conditions)}{hint}")
 ALL_METHODS = tuple(agents.METHODS) + ("rarl",)
 
 
@@ -65,7 +116,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
         "n_report": 5,               # fresh episodes of the selected latent, reported
         "workers": 0,                # processes; 0 = every core
         "seed": 0,                   # base of the evaluation episodes' seeds
-        "perturbations": tuple(tasks.PERTURBATIONS[task]),
-        "force_mode": "pulse",       # 'pulse' (steps 10-15, the paper) or 'sustained'
+        "perturbations": tuple(EVAL_CONDITIONS[task]),  # conditions evaluated by default
+        "force_mode": "pulse",       # what the plain name 'force' means: force_<force_mode>
     })
     return c

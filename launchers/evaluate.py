@@ -1,11 +1,15 @@
 """Few-shot evaluation of a trained run on a perturbation grid (the paper's protocol).
 
-    python -m launchers.evaluate --workdir=DIR --perturbation=obstacle   # or =all
+    python -m launchers.evaluate --workdir=DIR --perturbation=force_sustained   # or =all
 
-For each level, each latent runs ``n_select`` deterministic episodes; the best latent (highest
-mean) then runs ``n_report`` fresh episodes, whose mean is the reported return. Also measures every
-latent on the unperturbed task (for the sub-optimality figure). Writes ``DIR/eval/<p>.json``
-(atomically); levels are spread over every core. Defaults come from the run's ``config.eval``.
+``--perturbation`` names an evaluation condition (launchers/configs.py ``EVAL_CONDITIONS``: a
+perturbation with its options, e.g. ``force_pulse`` / ``force_sustained``), ``all`` (every
+condition of the task) or, by default, the run's ``config.eval.perturbations``; the plain name
+``force`` means ``force_<config.eval.force_mode>``. For each level, each latent runs ``n_select``
+deterministic episodes; the best latent (highest mean) then runs ``n_report`` fresh episodes,
+whose mean is the reported return. Also measures every latent on the unperturbed task (for the
+sub-optimality figure). Writes ``DIR/eval/<condition>.json`` (atomically); levels are spread over
+every core. Defaults come from the run's ``config.eval``.
 """
 
 from __future__ import annotations
@@ -18,23 +22,43 @@ import time
 from absl import flags
 
 import tasks
-from launchers import common, runs
+from launchers import common, configs, runs
 from smerl_dmc import evaluation
 
 FLAGS = flags.FLAGS
 
 
-def eval_path(workdir: str, perturbation: str) -> str:
-    return os.path.join(workdir, "eval", f"{perturbation}.json")
+def eval_path(workdir: str, condition: str) -> str:
+    return os.path.join(workdir, "eval", f"{condition}.json")
 
 
-def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, workers=None,
+def resolve(config, name: str) -> str:
+    """The evaluation condition ``name`` means for this run (UserError naming the valid ones)."""
+    try:
+        return configs.resolve_condition(config.task, name, config.eval.force_mode)
+    except ValueError as e:
+        raise common.UserError(str(e)) from None
+
+
+def selected_conditions(config, name: str | None) -> list[str]:
+    """``name`` (a condition or alias), ``'all'`` (every condition of the task) or ``None``
+    (the run's ``config.eval.perturbations``), as condition names without repeats."""
+    if name == "all":
+        return list(configs.eval_conditions(config.task))
+    names = [name] if name is not None else list(config.eval.perturbations)
+    return list(dict.fromkeys(resolve(config, n) for n in names))
+
+
+def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, workers=None,
              force: bool = False, progress: bool = True) -> dict:
+    """Evaluates the finished run in ``workdir`` on one evaluation condition (or the alias
+    ``force``) and writes ``eval/<condition>.json``; an existing file is returned unless
+    ``force``."""
     config = runs.load_run_config(workdir)
     runs.read_final(workdir)  # refuses unfinished runs
-    valid = tasks.PERTURBATIONS[config.task]
-    common.check_choice(f"perturbation for {config.task}", perturbation, valid)
-    path = eval_path(workdir, perturbation)
+    condition = resolve(config, condition)
+    perturbation, cond_options = configs.eval_conditions(config.task)[condition]
+    path = eval_path(workdir, condition)
     if os.path.exists(path) and not force:
         import json
 
@@ -44,10 +68,11 @@ def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, w
     n_report = int(n_report or config.eval.n_report)
     workers = int(config.eval.workers if workers is None else workers) or os.cpu_count() or 1
     levels = [float(x) for x in tasks.levels(config.task, perturbation)]
-    options = runs.perturbation_options(config, perturbation)
-    make_env = runs.eval_env_factory(config, perturbation, **options)
+    options = {**tasks.options(config.task, perturbation), **cond_options}
+    options.pop("backend")  # the run's config.env decides the backend
+    make_env = runs.eval_env_factory(config, perturbation, **cond_options)
     make_policy = functools.partial(runs.load_policy, workdir)
-    label = f"{config.task}/{config.method}/s{config.seed} {perturbation}"
+    label = f"{config.task}/{config.method}/s{config.seed} {condition}"
     t0 = time.perf_counter()
 
     def report(done, total, result):
@@ -67,7 +92,7 @@ def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, w
                                      n_select=n_select, n_report=1, seed=int(config.eval.seed))
     out.update({
         "task": config.task, "method": config.method, "seed": int(config.seed),
-        "perturbation": perturbation, "perturbation_options": options,
+        "condition": condition, "perturbation": perturbation, "perturbation_options": options,
         "unperturbed_select_means": base["select_means"],
         "unperturbed_select_returns": base["select_returns"],
     })
@@ -81,11 +106,14 @@ def evaluate(workdir: str, perturbation: str, *, n_select=None, n_report=None, w
 def define_flags() -> None:
     """Command-line flags; defined only when this module is the program (not when imported)."""
     flags.DEFINE_string("workdir", None, "a finished training run directory")
-    flags.DEFINE_string("perturbation", "all", "perturbation, or 'all' (every one of the task)")
+    flags.DEFINE_string("perturbation", None,
+                        "evaluation condition (e.g. obstacle, force_pulse, force_sustained, "
+                        "motor; 'force' = force_<config.eval.force_mode>), or 'all' (every "
+                        "condition of the task); default: the run's config.eval.perturbations")
     flags.DEFINE_integer("n_select", None, "selection episodes per latent (default: config.eval)")
     flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
     flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
-    flags.DEFINE_bool("force", False, "re-evaluate even if eval/<perturbation>.json exists")
+    flags.DEFINE_bool("force", False, "re-evaluate even if eval/<condition>.json exists")
 
 
 def main(argv):
@@ -95,9 +123,7 @@ def main(argv):
     if common.CONFIG_OVERRIDES:
         raise common.UserError("evaluate takes no --config overrides; use its flags")
     config = runs.load_run_config(FLAGS.workdir)
-    perts = (list(tasks.PERTURBATIONS[config.task]) if FLAGS.perturbation == "all"
-             else [FLAGS.perturbation])
-    for p in perts:
+    for p in selected_conditions(config, FLAGS.perturbation):
         evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
                  workers=FLAGS.workers, force=FLAGS.force)
 

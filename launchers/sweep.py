@@ -55,12 +55,12 @@ FIG6_GRID = ("agent.alpha,agent.eps_fraction="
 FIG7_GRID = "agent.alpha=0.1,0.5,1,10"
 PRESETS = {
     "fig6": dict(blocks=[(("cheetah_goal",), ("smerl",), (FIG6_GRID,))], seeds=("0",),
-                 evaluate=("obstacle", "force")),
+                 evaluate=("obstacle", "force_pulse")),
     "fig7": dict(blocks=[(("cheetah_goal", "walker_velocity"), ("sac_diayn",), (FIG7_GRID,))],
-                 seeds=("0",), evaluate=("obstacle", "force")),
+                 seeds=("0",), evaluate=("obstacle", "force_pulse")),
 }
 PRESETS["sensitivity"] = dict(blocks=PRESETS["fig6"]["blocks"] + PRESETS["fig7"]["blocks"],
-                              seeds=("0",), evaluate=("obstacle", "force"))
+                              seeds=("0",), evaluate=("obstacle", "force_pulse"))
 
 # Runs a command so that it dies with its parent (the sweep, or the Ray worker) on Linux: no
 # orphaned trainer keeps writing into a workdir after the sweep was killed.
@@ -259,7 +259,7 @@ def expand(blocks, seeds, *, root: str, fixed: dict | None = None,
                 raise common.UserError(f"config.{k} is both fixed (--config) and swept (--grid)")
         for task in dict.fromkeys(task_list):
             common.check_choice("task", task, tasks_pkg.TASKS)
-            perts = _evaluations(task, evaluate, tasks_pkg)
+            perts = _evaluations(task, evaluate, fixed.get("eval.force_mode", "pulse"))
             for method in dict.fromkeys(method_list):
                 common.check_choice("method", method, configs.ALL_METHODS)
                 for combo in itertools.product(*[points for _, points in axes]):
@@ -293,15 +293,18 @@ def expand(blocks, seeds, *, root: str, fixed: dict | None = None,
     return list(out.values())
 
 
-def _evaluations(task: str, evaluate, tasks_pkg) -> tuple:
+def _evaluations(task: str, evaluate, force_mode: str = "pulse") -> tuple:
+    """Evaluation condition names (configs.EVAL_CONDITIONS; ``force`` is an alias of
+    ``force_<force_mode>``), or every condition of the task for ``("all",)``."""
     if not evaluate:
         return ()
-    valid = tuple(tasks_pkg.PERTURBATIONS[task])
     if list(evaluate) == ["all"]:
-        return valid
-    for p in evaluate:
-        common.check_choice(f"perturbation for {task}", p, valid)
-    return tuple(dict.fromkeys(evaluate))
+        return tuple(configs.eval_conditions(task))
+    try:
+        names = [configs.resolve_condition(task, p, force_mode) for p in evaluate]
+    except ValueError as e:
+        raise common.UserError(str(e)) from None
+    return tuple(dict.fromkeys(names))
 
 
 def read_r_sac(paths, tasks_in_sweep) -> dict:
@@ -680,8 +683,9 @@ def define_flags():
     flags.DEFINE_float("r_sac", None, "R_SAC for every run (sets agent.r_sac; one task only)")
     flags.DEFINE_list("r_sac_from", None, "reproduce roots (r_sac.json) or finished SAC runs "
                       "to read R_SAC from, one per task")
-    flags.DEFINE_list("evaluate", None, "after training, evaluate on these perturbations "
-                      "('all' = every perturbation of the task)")
+    flags.DEFINE_list("evaluate", None, "after training, evaluate on these evaluation "
+                      "conditions ('force' = force_<config.eval.force_mode>; 'all' = every "
+                      "condition of the task)")
     flags.DEFINE_enum("backend", "local", ["local", "ray"], "where runs run")
     flags.DEFINE_integer("parallel", None, "local: concurrent runs (default every core); "
                          "local Ray: its CPUs")

@@ -1,8 +1,11 @@
 """Tables and figures like the paper's, from run directories' evaluation JSONs.
 
 Inputs are *run records*: ``{"task", "method", "seed", "alpha", "eps_fraction", "label",
-"evals": {perturbation: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from run
-directories by ``load_run``. Outputs (PNG + markdown under ``out``):
+"evals": {condition: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from run
+directories by ``load_run``; a condition is an eval file's stem (``obstacle``, ``force_pulse``,
+``force_sustained``, ``motor``, ``wall``; older runs' ``force``), written ``<perturbation>``
+below and titled by ``condition_label`` (``force (pulse)``). Outputs (PNG + markdown under
+``out``):
 
 - ``robustness_<task>_<perturbation>.png`` + a markdown table: per method, the reported return
   of the selected latent per level, mean over seeds with a ±0.5·std band (numpy ddof=0, as the
@@ -44,6 +47,20 @@ PERTURBATION_XLABEL = {
     "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
     "motor": "motor-failure duration (steps)", "wall": "wall half-length",
 }
+
+
+def condition_label(name: str) -> str:
+    """How an evaluation condition (an eval file's stem) reads in titles: ``force_pulse`` ->
+    ``force (pulse)``; a plain perturbation name (``obstacle``, an old ``force``) is itself."""
+    base, sep, variant = name.partition("_")
+    return f"{base} ({variant.replace('_', ' ')})" if sep and base and variant else name
+
+
+def condition_xlabel(name: str) -> str:
+    """The level axis of a condition: its perturbation's (``force_sustained`` -> force's)."""
+    if name in PERTURBATION_XLABEL:
+        return PERTURBATION_XLABEL[name]
+    return PERTURBATION_XLABEL.get(name.partition("_")[0], name)
 
 
 def load_run(workdir: str) -> dict:
@@ -125,7 +142,8 @@ def robustness_table(agg: dict, task: str, perturbation: str) -> str:
     levels = agg[methods[0]]["levels"]
     head = "| level | " + " | ".join(
         f"{METHOD_LABELS.get(m, m)} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
-    lines = [f"### {task} + {perturbation}: reported return of the selected latent",
+    lines = [f"### {task} + {condition_label(perturbation)}: reported return of the selected "
+             "latent",
              "", "mean over seeds [bootstrap 95% CI]", "", head,
              "|---|" + "---|" * len(methods)]
     for j, lv in enumerate(levels):
@@ -148,9 +166,9 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
         ax.plot(x, a["mean"], label=METHOD_LABELS.get(m, m), **METHOD_STYLE.get(m, {}))
         ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.3,
                         color=METHOD_STYLE.get(m, {}).get("color"))
-    ax.set_xlabel(PERTURBATION_XLABEL.get(perturbation, perturbation))
+    ax.set_xlabel(condition_xlabel(perturbation))
     ax.set_ylabel("episode return (selected latent)")
-    ax.set_title(f"{task} + {perturbation}")
+    ax.set_title(f"{task} + {condition_label(perturbation)}")
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -162,7 +180,8 @@ def latent_table(run: dict, perturbation: str) -> str:
     ev = run["evals"][perturbation]
     per_level = ev["per_level"]
     latents = per_level[0]["latents"]
-    lines = [f"### {run['label']}: per-latent return, {run['task']} + {perturbation}", "",
+    lines = [f"### {run['label']}: per-latent return, {run['task']} + "
+             f"{condition_label(perturbation)}", "",
              "mean of the selection episodes; **bold** = the selected latent", "",
              "| level | " + " | ".join(f"z={z}" for z in latents) + " | selected | reported |",
              "|---|" + "---|" * (len(latents) + 2)]
@@ -205,7 +224,7 @@ def suboptimality_plot(runs, task, perturbation, path) -> str | None:
     ax.scatter(xs, ys, color="black", marker="x")
     ax.set_xlabel("sub-optimality on the train task: max_z R(z) − R(selected)")
     ax.set_ylabel("SMERL reported return")
-    ax.set_title(f"{task} + {perturbation}")
+    ax.set_title(f"{task} + {condition_label(perturbation)}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -237,8 +256,9 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
                 name = "α" if vary == "alpha" else "ε"
                 ax.plot(x, y, marker="o", label=f"{name}={value:g} (n={len(rs)})")
             fixed_name = "ε" if vary == "alpha" else "α"
-            ax.set_title(f"SMERL {task} + {perturbation}, {fixed_name}={fixed_value:g}")
-            ax.set_xlabel(PERTURBATION_XLABEL.get(perturbation, perturbation))
+            ax.set_title(f"SMERL {task} + {condition_label(perturbation)}, "
+                         f"{fixed_name}={fixed_value:g}")
+            ax.set_xlabel(condition_xlabel(perturbation))
             ax.set_ylabel("episode return (selected latent)")
             ax.legend(fontsize=8)
             fig.tight_layout()

@@ -100,3 +100,43 @@ def test_suboptimality_points(runs):
 def test_not_a_run_directory(tmp_path):
     with pytest.raises(FileNotFoundError, match="not a run directory"):
         report.load_run(str(tmp_path))
+
+
+def test_force_conditions_and_old_force_files_are_labelled_and_loaded(tmp_path):
+    """New runs evaluate force in both modes (eval/force_pulse.json, eval/force_sustained.json);
+    older run directories hold eval/force.json: all load, keyed by file stem, and read well."""
+    root = tmp_path / "runs"
+    new = write_run(root, "cheetah-smerl-s0", task="cheetah_goal", method="smerl", seed=0,
+                    reported=[1.0, 2.0, 3.0], select_means=[[0.0] * 5] * 3,
+                    perturbation="force_pulse")
+    with open(os.path.join(new, "eval", "force_pulse.json")) as f:
+        ev = json.load(f)
+    ev["reported_return"] = [-1.0, -2.0, -3.0]
+    with open(os.path.join(new, "eval", "force_sustained.json"), "w") as f:
+        json.dump(ev, f)
+    old = write_run(root, "cheetah-smerl-s1", task="cheetah_goal", method="smerl", seed=1,
+                    reported=[4.0, 5.0, 6.0], select_means=[[0.0] * 5] * 3, perturbation="force")
+    runs = [report.load_run(d) for d in (new, old)]
+    assert set(runs[0]["evals"]) == {"force_pulse", "force_sustained"}
+    assert set(runs[1]["evals"]) == {"force"}
+    assert report.condition_label("force_pulse") == "force (pulse)"
+    assert report.condition_label("force_sustained") == "force (sustained)"
+    assert report.condition_label("force") == "force"
+    assert report.condition_label("obstacle") == "obstacle"
+    assert report.condition_xlabel("force_sustained") == report.PERTURBATION_XLABEL["force"]
+    assert report.condition_xlabel("wall") == report.PERTURBATION_XLABEL["wall"]
+    assert report.condition_xlabel("unknown_thing") == "unknown_thing"
+    out = tmp_path / "report"
+    written = report.make_report(runs, str(out))
+    names = {os.path.basename(p) for p in written["png"]}
+    assert {f"robustness_cheetah_goal_{c}.png"
+            for c in ("force_pulse", "force_sustained", "force")} <= names
+    text = open(out / "report.md").read()
+    assert "### cheetah_goal + force (pulse): reported return" in text
+    assert "### cheetah_goal + force (sustained): reported return" in text
+    assert "### cheetah_goal + force: reported return" in text
+    # each condition aggregates its own files: sustained's numbers are not pulse's
+    assert report.aggregate(runs, "cheetah_goal", "force_sustained")["smerl"]["mean"].tolist() \
+        == [-1.0, -2.0, -3.0]
+    assert report.aggregate(runs, "cheetah_goal", "force")["smerl"]["mean"].tolist() \
+        == [4.0, 5.0, 6.0]

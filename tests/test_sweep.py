@@ -97,7 +97,18 @@ def test_fig6_preset_is_the_papers_alpha_epsilon_points(tmp_path):
     pairs = [(r.point["agent.alpha"], r.point["agent.eps_fraction"]) for r in out]
     assert pairs == [(0.1, 0.1), (0.5, 0.1), (1.0, 0.1), (10.0, 0.1), (1.0, 0.2), (1.0, 0.3)]
     assert all(r.task == "cheetah_goal" and r.method == "smerl" for r in out)
-    assert all(r.evaluate == ("obstacle", "force") for r in out)
+    assert all(r.evaluate == ("obstacle", "force_pulse") for r in out)
+    # the plain name 'force' is an alias of force_<eval.force_mode>; 'all' = every condition
+    alias = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
+                         evaluate=("force", "force_pulse"))
+    assert all(r.evaluate == ("force_pulse",) for r in alias)
+    every = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
+                         evaluate=("all",), fixed={"eval.force_mode": "sustained"})
+    assert every[0].evaluate == ("obstacle", "force_pulse", "force_sustained", "motor")
+    sustained = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"),
+                             r_sac=r_sac, evaluate=("force",),
+                             fixed={"eval.force_mode": "sustained"})
+    assert sustained[0].evaluate == ("force_sustained",)
     assert all(float(r.overrides["agent.r_sac"]) == 123.5 for r in out)
     assert out[0].name == "cheetah_goal-smerl-agent.alpha=0.1-agent.eps_fraction=0.1-s0"
     both = sweep.expand(sweep.PRESETS["sensitivity"]["blocks"], [0], root=str(tmp_path / "s"),
