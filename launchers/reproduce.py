@@ -12,6 +12,15 @@
 Resumable: finished stages are skipped (finished runs are not retrained, killed runs resume from
 their checkpoints, existing evaluations and recordings are kept). ``--preset=demo`` is the small
 budget of ``make demo``; ``--preset=paper`` the paper's budgets.
+
+``--config.X=...`` is passed to every training run (SAC seed 0 included) whose method's config has
+the key, and wins over the preset's value (``--config.total_steps=5000`` replaces the demo's
+budget); since the run's config.json holds the evaluation settings, ``--config.eval.X`` reaches
+the evaluation stage too. Every override is checked against the config of each method to train
+before anything runs: a key that no such method has, or a bad value, ends in one error line.
+``task``, ``method``, ``seed`` (use the flags), ``agent.r_sac`` and ``agent.threshold`` (reproduce
+measures R_SAC itself; SMERL's threshold follows from it) are refused. A run directory that holds
+a run trained with another value of an overridden key is refused too.
 """
 
 from __future__ import annotations
@@ -36,6 +45,63 @@ DEMO = {
 PAPER_SEEDS = (0, 1, 2)
 RECORD_LEVEL = {"nav2d": ("wall", 1.5), "cheetah_goal": ("obstacle", 0.2),
                 "walker_velocity": ("force", 50.0), "hopper_velocity": ("force", 50.0)}
+
+
+# Config keys reproduce sets itself: a --config override of them is refused.
+FIXED_KEYS = {
+    "task": "use --task", "method": "use --methods", "seed": "use --seeds",
+    "agent.r_sac": "reproduce measures R_SAC itself (stage 1)",
+    "agent.threshold": "SMERL's threshold is R_SAC - eps_fraction*|R_SAC| with the measured R_SAC",
+}
+
+
+def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str, dict]:
+    """Per method: the ``--config`` overrides of its training runs, the preset's and then the
+    user's (a user value wins over the preset's), checked against that method's config.
+
+    A user key is passed to the methods whose config has it (a note names the others); a key that
+    none of ``methods`` has, a bad value, or a key in ``FIXED_KEYS`` raises UserError."""
+    import agents
+
+    for key in user:
+        if key in FIXED_KEYS:
+            raise common.UserError(f"reproduce does not take --config.{key}: {FIXED_KEYS[key]}")
+    methods = tuple(dict.fromkeys(methods))
+    base = {m: configs.get_config(task, m) for m in methods}
+    for key, text in user.items():
+        if not any(common.has_key(c, key) for c in base.values()):
+            common.apply_overrides(configs.get_config(task, methods[0]), {key: text})  # raises
+    out = {}
+    for m in methods:
+        overrides = {k: str(v) for k, v in preset.items()}
+        overrides.update({k: v for k, v in user.items() if common.has_key(base[m], k)})
+        try:
+            config = common.apply_overrides(base[m], overrides)
+            cls = agents.RarlConfig if m == "rarl" else agents.DiversityConfig
+            cls.from_dict(config.agent.to_dict())
+        except (common.UserError, ValueError, TypeError) as e:
+            raise common.UserError(f"{e} (in the {m} runs)") from None
+        out[m] = overrides
+    for key in user:
+        missing = [m for m in methods if not common.has_key(base[m], key)]
+        if missing:
+            print(f"note: config.{key} does not exist for {', '.join(missing)}; not passed to "
+                  "their runs", file=sys.stderr)
+    return out
+
+
+def check_existing(root: str, task: str, runs_planned, overrides: dict) -> None:
+    """Refuses a planned run directory that holds a run trained with another value of a key
+    this command overrides (checked before anything runs)."""
+    for method, seed in runs_planned:
+        workdir = os.path.join(root, run_name(method, seed))
+        if not os.path.exists(os.path.join(workdir, "config.json")):
+            continue
+        saved = common.read_run_config(workdir)
+        config = configs.get_config(task, method)
+        config.seed = int(seed)
+        config = common.apply_overrides(config, overrides[method])
+        common.check_saved_config(workdir, saved, config, overrides[method])
 
 
 def _default_methods() -> tuple[str, ...]:
@@ -84,10 +150,16 @@ def _run_or_fail(jobs, parallel):
 
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
-              seeds=None, parallel: int | None = None) -> dict:
+              seeds=None, parallel: int | None = None,
+              config_overrides: dict | None = None) -> dict:
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     p = plan(task, preset, methods, seeds)
+    user_overrides = dict(config_overrides or {})
+    overrides = training_overrides(task, ("sac", "smerl") + p["methods"], p["overrides"],
+                                   user_overrides)
+    planned = [("sac", 0)] + [(m, s) for m in p["methods"] for s in p["seeds"]]
+    check_existing(root, task, dict.fromkeys(planned), overrides)
     os.makedirs(root, exist_ok=True)
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
@@ -95,11 +167,12 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
 
     # 1. SAC seed 0 -> R_SAC
     stage("1/5 train SAC seed 0 and measure R_SAC")
-    failed = _run_or_fail([train_job(root, task, "sac", 0, p["overrides"])], 1)
+    failed = _run_or_fail([train_job(root, task, "sac", 0, overrides["sac"])], 1)
     if failed:
         raise common.UserError(f"SAC training failed; see {failed[0].log}")
     sac_dir = os.path.join(root, run_name("sac", 0))
-    eps = configs.get_config(task, "smerl").agent.eps_fraction
+    eps = common.apply_overrides(configs.get_config(task, "smerl"),
+                                 overrides["smerl"]).agent.eps_fraction
     record_ = runs.r_sac_record(runs.read_final(sac_dir), task, eps, sac_dir)
     if record_["episodes"] < runs.R_SAC_MIN_EPISODES:
         print(f"warning: R_SAC from {record_['episodes']} stochastic episodes (fewer than "
@@ -118,21 +191,22 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
         for seed in p["seeds"]:
             if method == "sac" and seed == 0:
                 continue
-            overrides = dict(p["overrides"])
+            run_overrides = dict(overrides[method])
             if method != "rarl":
-                overrides["agent.r_sac"] = r_sac
-            jobs.append(train_job(root, task, method, seed, overrides))
+                run_overrides["agent.r_sac"] = r_sac
+            jobs.append(train_job(root, task, method, seed, run_overrides))
     failed = _run_or_fail(jobs, parallel)
     run_dirs = [os.path.join(root, run_name(m, s)) for m in p["methods"] for s in p["seeds"]]
     run_dirs = [d for d in run_dirs if runs.is_finished(d)]
 
     # 3. evaluate every finished run on every perturbation
-    stage(f"3/5 evaluate {len(run_dirs)} runs on {', '.join(tasks.PERTURBATIONS[task])}")
+    conditions = list(configs.eval_conditions(task))
+    stage(f"3/5 evaluate {len(run_dirs)} runs on {', '.join(conditions)}")
     from launchers import evaluate
 
     for d in run_dirs:
-        for pert in tasks.PERTURBATIONS[task]:
-            evaluate.evaluate(d, pert, workers=parallel)
+        for condition in conditions:
+            evaluate.evaluate(d, condition, workers=parallel)
 
     # 4. recordings of SMERL seed 0 (or the first latent method)
     stage("4/5 record every latent")
@@ -155,6 +229,7 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     out = os.path.join(root, "report")
     written = report.make(run_dirs, out)
     summary = {"task": task, "preset": preset, "root": root, "r_sac": r_sac,
+               "config_overrides": user_overrides,
                "runs": run_dirs, "failed": [j.name for j in failed], "report": out,
                "figures": written["png"], "recordings": recordings,
                "seconds": time.perf_counter() - t0}
@@ -185,11 +260,12 @@ def main(argv):
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
     summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
-                        seeds=FLAGS.seeds, parallel=FLAGS.parallel)
+                        seeds=FLAGS.seeds, parallel=FLAGS.parallel,
+                        config_overrides=common.CONFIG_OVERRIDES)
     if summary["failed"]:
         sys.exit(1)
 
 
 if __name__ == "__main__":
     define_flags()
-    common.main_with_errors(main)
+    common.main_with_errors(main, config_overrides=True)

@@ -234,6 +234,22 @@ def one_line_error(proc):
     return lines[-1]
 
 
+@pytest.mark.parametrize("overrides, message", [
+    (["--config.total_step=10"], "unknown config key config.total_step; valid keys of config:"),
+    (["--config.agent.nope=1"], "unknown config key config.agent.nope"),
+    (["--config.total_steps=abc"], "config.total_steps is an int; got 'abc'"),
+    (["--config.agent.r_sac=-7"], "does not take --config.agent.r_sac"),
+    (["--config.agent.threshold=-7"], "does not take --config.agent.threshold"),
+    (["--config.seed=3"], "does not take --config.seed: use --seeds"),
+])
+def test_reproduce_refuses_bad_overrides_before_anything(tmp_path, overrides, message):
+    root = tmp_path / "root"
+    proc = launch("reproduce", "--task=nav2d", "--preset=demo", f"--root={root}", *overrides,
+                  check=False)
+    assert message in one_line_error(proc)
+    assert not root.exists()
+
+
 @pytest.mark.parametrize("module, args", [
     ("record", ["--workdir=WD"]),
     ("report", ["--runs=WD", "--out=OUT"]),
@@ -256,3 +272,28 @@ def test_train_refuses_other_overrides_for_a_finished_run(trained):
     assert "unknown config key config.total_step" in one_line_error(proc)
     same = launch("train", f"--workdir={trained}", "--config.total_steps=600")
     assert "already trained" in same.stderr
+
+
+def test_reproduce_forwards_overrides_to_every_training_run(tmp_path):
+    root = tmp_path / "root"
+    tiny = {**TINY, "total_steps": 300, "log_every": 100, "checkpoint_every": 300,
+            "final_episodes": 1, "eval.workers": 1}
+    proc = launch("reproduce", "--task=nav2d", "--preset=demo", "--methods=sac,smerl",
+                  f"--root={root}", "--parallel=1", config=tiny)
+    r_sac = json.load(open(root / "r_sac.json"))["r_sac"]
+    for name in ("sac-s0", "smerl-s0"):
+        cfg = json.load(open(root / name / "config.json"))
+        assert cfg["total_steps"] == 300  # the user's value, not the demo preset's 20k
+        assert cfg["agent"]["batch_size"] == 32 and cfg["eval"]["n_select"] == 1
+        assert json.load(open(root / name / "final.json"))["env_steps"] == 300
+    assert json.load(open(root / "smerl-s0" / "config.json"))["agent"]["r_sac"] == r_sac
+    summary = json.load(open(root / "reproduce.json"))
+    assert summary["config_overrides"]["total_steps"] == "300"
+    assert "R_SAC" in proc.stdout
+    # The same root with another value of an overridden key: refused before anything runs.
+    mtime = os.path.getmtime(root / "reproduce.json")
+    proc = launch("reproduce", "--task=nav2d", "--preset=demo", "--methods=sac,smerl",
+                  f"--root={root}", config={**tiny, "total_steps": 400}, check=False)
+    assert "was trained with config.total_steps=300, this command asks for 400" in \
+        one_line_error(proc)
+    assert os.path.getmtime(root / "reproduce.json") == mtime
