@@ -16,6 +16,7 @@ from tasks.environment import ComposerEnvironment, FastEnvironment
 from tasks.locomotion import CheetahGoal, HopperVelocity, LocomotionVelocity, WalkerVelocity
 from tasks.navigation import Nav2D
 from tasks.perturbations import (
+    BARRIER_SIDES,
     FORCE_CALIBRATION,
     FORCE_MODES,
     LEVELS,
@@ -23,19 +24,30 @@ from tasks.perturbations import (
     OBSTACLE_SIZE_SCALE,
     OBSTACLE_X,
     WALL_LAYOUTS,
+    BarrierPerturbation,
     ForcePerturbation,
     MotorPerturbation,
     ObstaclePerturbation,
     Perturbation,
     WallPerturbation,
 )
-from tasks.registry import BACKENDS, PERTURBATIONS, TASKS, levels, load, options
+from tasks.registry import (
+    BACKENDS,
+    PERTURBATIONS,
+    TASKS,
+    levels,
+    load,
+    options,
+    reference_returns,
+)
 from tasks.robots import ROBOTS, PointRobot, RobotSpec, SuiteRobot
 
 __all__ = [
     "ADVERSARY_AXES",
+    "BARRIER_SIDES",
     "ADVERSARY_BODIES",
     "AdversaryHook",
+    "BarrierPerturbation",
     "BACKENDS",
     "FORCE_CALIBRATION",
     "FORCE_MODES",
@@ -66,4 +78,5 @@ __all__ = [
     "levels",
     "load",
     "options",
+    "reference_returns",
 ]

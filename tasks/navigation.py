@@ -22,6 +22,7 @@ GOAL_RADIUS = 0.5
 BOUND = 4.0
 CONTROL_TIMESTEP = 0.1
 SUBSTEPS = 5
+POINT_RADIUS = 0.25
 
 
 class Nav2D(SmerlTask):
@@ -32,7 +33,8 @@ class Nav2D(SmerlTask):
         h = CONTROL_TIMESTEP / SUBSTEPS
         arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION["point"],
                             floor_size=(BOUND + 1, BOUND + 1, 0.1))
-        robot = PointRobot(control_timestep=CONTROL_TIMESTEP, physics_timestep=h, bound=BOUND)
+        robot = PointRobot(control_timestep=CONTROL_TIMESTEP, physics_timestep=h, bound=BOUND,
+                           radius=POINT_RADIUS)
         super().__init__(arena, robot, physics_timestep=h, substeps=SUBSTEPS,
                          max_episode_steps=max_episode_steps)
         self._start = np.asarray(start, np.float64)

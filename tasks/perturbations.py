@@ -12,7 +12,10 @@ run the same hooks (tasks/environment.py).
   ``before_step`` during the window (``mode='pulse'``: steps 10..15; ``'sustained'``: 10..end).
 - ``MotorPerturbation``: zeroes the official code's actuators in ``data.ctrl`` (after the task has
   written the action) during steps 10..10+L.
-- ``WallPerturbation`` (nav2d): wall props across the start-goal line, three layouts.
+- ``BarrierPerturbation`` (nav2d): one box across the start-goal line from one side, its tip
+  reaching D across the line; the exact cost of passing it is stored with its level grid.
+- ``WallPerturbation`` (nav2d): wall props across the start-goal line, three layouts (harder:
+  most of their levels cannot be passed by any near-optimal policy).
 
 Windows use the task's 1-based control step index (tasks/base.py): ``is_active(step)``.
 """
@@ -25,6 +28,8 @@ import math
 import mujoco
 import numpy as np
 from dm_control import composer, mjcf
+
+from tasks import detour
 
 # --------------------------------------------------------------------------------------------
 # Level grids (the paper's; wall: the nav2d wall half-length)
@@ -54,6 +59,9 @@ LEVELS = {
     ("walker_velocity", "motor"): _grid(10.0, 100.0, 10.0),
     ("hopper_velocity", "motor"): _grid(10.0, 100.0, 10.0),
     ("nav2d", "wall"): _grid(0.0, 3.0, 0.25),
+    # D from -0.25 (the tip just touches the straight path's swept disc: passing is free) to
+    # 0.30 in 2.5 cm steps; the cost of passing grows from 0 to about 4 ε (docs/tasks.md).
+    ("nav2d", "barrier"): _grid(-0.25, 0.30, 0.025),
 }
 
 WINDOW_START = 10  # the official perturbations start at control step 10
@@ -418,12 +426,33 @@ class MotorPerturbation(_WindowedPerturbation):
 
 
 # --------------------------------------------------------------------------------------------
-# nav2d walls
+# nav2d walls and the barrier
 # --------------------------------------------------------------------------------------------
 
 WALL_LAYOUTS = ("center", "offset", "u")
-WALL_HALF_THICKNESS = 0.02
+#: Wall and barrier half-thickness. A wall is solid when no physics substep can carry the
+#: point's centre past the wall's mid-plane: MuJoCo then pushes the point back out on the side
+#: it came from, else *through* the wall. One substep moves the point by at most
+#: ``sqrt(2) / SUBSTEPS`` = 0.283 m (the action is a per-control-step displacement in [-1, 1]^2,
+#: tasks/navigation.py), and contact starts once the sphere (radius 0.25) touches the face, so
+#: radius + half-thickness must exceed 0.283 m: 0.25 + 0.1 = 0.35 m leaves a 24% margin
+#: (tests/test_tasks.py sweeps approach phases and speeds against every level).
+WALL_HALF_THICKNESS = 0.1
 WALL_HALF_HEIGHT = 0.5
+#: The barrier: a straight box perpendicular to the start-goal line through the path's midpoint,
+#: standing on one side of the line (``side``) and reaching across it by the level D (m; D < 0:
+#: its tip stops short of the line). It is this long, so its far end lies beyond the arena: the
+#: only way past is round its tip.
+BARRIER_LENGTH = 4.0
+BARRIER_SIDES = ("+", "-")
+
+
+def _path_frame(start, goal):
+    """(midpoint, unit path direction u, unit left normal n) of the start-goal line."""
+    s = np.asarray(start, np.float64)
+    g = np.asarray(goal, np.float64)
+    u = (g - s) / np.linalg.norm(g - s)
+    return (s + g) / 2, u, np.array([-u[1], u[0]])
 
 
 def wall_segments(layout: str, half_length: float, start, goal) -> list[tuple[float, ...]]:
@@ -444,11 +473,8 @@ def wall_segments(layout: str, half_length: float, start, goal) -> list[tuple[fl
     L = float(half_length)
     if L <= 0:
         return []
-    s = np.asarray(start, np.float64)
-    g = np.asarray(goal, np.float64)
-    u = (g - s) / np.linalg.norm(g - s)
-    w = np.array([u[1], -u[0]])
-    m = (s + g) / 2
+    m, u, n = _path_frame(start, goal)
+    w = -n
     segs = []
     if layout == "offset":
         c = m + 0.5 * L * w
@@ -462,21 +488,76 @@ def wall_segments(layout: str, half_length: float, start, goal) -> list[tuple[fl
     return [tuple(float(v) for v in (*p0, *p1)) for p0, p1 in segs]
 
 
-class Walls(composer.Entity):
-    """Static wall boxes (contype 2: they collide with the point only, frictionless)."""
+def segment_box(segment) -> detour.Box:
+    """The wall box around a centre line: as long as the segment, WALL_HALF_THICKNESS thick."""
+    x0, y0, x1, y1 = segment
+    return detour.Box(center=((x0 + x1) / 2, (y0 + y1) / 2),
+                      half_size=(0.5 * math.hypot(x1 - x0, y1 - y0), WALL_HALF_THICKNESS),
+                      yaw=math.atan2(y1 - y0, x1 - x0))
 
-    def _build(self, segments, solimp, solref, name: str = "walls"):
+
+def barrier_box(reach: float, side: str, start, goal) -> detour.Box:
+    """The barrier at level ``reach`` (D): along the left normal n of the start-goal line it
+    spans ``[-D, BARRIER_LENGTH - D]`` (side ``+``: it stands on the left of the line, looking
+    from start to goal, and its tip reaches D into the right half) or the mirror image (``-``)."""
+    if side not in BARRIER_SIDES:
+        raise ValueError(f"barrier side must be one of {BARRIER_SIDES}; got {side!r}")
+    m, _, n = _path_frame(start, goal)
+    sign = 1.0 if side == "+" else -1.0
+    c = m + sign * (0.5 * BARRIER_LENGTH - float(reach)) * n
+    return detour.Box(center=(float(c[0]), float(c[1])),
+                      half_size=(0.5 * BARRIER_LENGTH, WALL_HALF_THICKNESS),
+                      yaw=math.atan2(n[1], n[0]))
+
+
+#: The best return of any policy passing the barrier (either side: they are mirror images),
+#: computed exactly by trajectory optimisation of the kinematic point with 1 mm clearance
+#: (tasks/detour.py; regenerate with ``python -m tasks.detour``, 86 s), and the best return
+#: without it (4.5·sqrt(2): four steps along the diagonal). Their difference is the paper's
+#: Figure 8 quantity R_M(π*_M) − R_M(π*_M′) for the barrier at level D.
+NAV2D_OPTIMAL_RETURN = -4.5 * math.sqrt(2)
+BARRIER_PASSING_RETURN = {  # level D: best return passing the barrier
+    -0.25: -6.366904660484741,  # cost 0.0029, 4 steps, clearance 0.2510
+    -0.225: -6.440015217330537,  # cost 0.0761, 4 steps, clearance 0.2510
+    -0.2: -6.511973107622314,  # cost 0.1480, 4 steps, clearance 0.2510
+    -0.175: -6.582526163583246,  # cost 0.2186, 4 steps, clearance 0.2510
+    -0.15: -6.651508808909496,  # cost 0.2875, 4 steps, clearance 0.2510
+    -0.125: -6.718817879122146,  # cost 0.3549, 4 steps, clearance 0.2510
+    -0.1: -6.784395108961969,  # cost 0.4204, 4 steps, clearance 0.2510
+    -0.075: -6.848214476338828,  # cost 0.4843, 4 steps, clearance 0.2510
+    -0.05: -6.910273032525428,  # cost 0.5463, 4 steps, clearance 0.2510
+    -0.025: -6.970584242439442,  # cost 0.6066, 5 steps, clearance 0.2510
+    0.0: -7.02917312922627,  # cost 0.6652, 4 steps, clearance 0.2510
+    0.025: -7.0860727546476125,  # cost 0.7221, 4 steps, clearance 0.2510
+    0.05: -7.14132160105768,  # cost 0.7774, 4 steps, clearance 0.2510
+    0.075: -7.219335242286125,  # cost 0.8554, 4 steps, clearance 0.2510
+    0.1: -7.301921809578445,  # cost 0.9380, 4 steps, clearance 0.2510
+    0.125: -7.381946626890237,  # cost 1.0180, 4 steps, clearance 0.2510
+    0.15: -7.45950421844995,  # cost 1.0955, 4 steps, clearance 0.2510
+    0.175: -7.534685709706269,  # cost 1.1707, 4 steps, clearance 0.2510
+    0.2: -7.607578748698483,  # cost 1.2436, 4 steps, clearance 0.2510
+    0.225: -7.678267510281048,  # cost 1.3143, 4 steps, clearance 0.2510
+    0.25: -7.746832756770697,  # cost 1.3829, 4 steps, clearance 0.2510
+    0.275: -7.819088085087186,  # cost 1.4551, 4 steps, clearance 0.2510
+    0.3: -7.916774472997694,  # cost 1.5528, 4 steps, clearance 0.2510
+}
+
+
+class Walls(composer.Entity):
+    """Static boxes (``detour.Box``; contype 2: they collide with the point only,
+    frictionless), ``WALL_HALF_HEIGHT`` high."""
+
+    def _build(self, boxes, solimp, solref, name: str = "walls"):
         self._mjcf_root = mjcf.RootElement(model=name)
         self._geoms = []
-        for i, (x0, y0, x1, y1) in enumerate(segments):
-            dx, dy = x1 - x0, y1 - y0
-            half = 0.5 * math.hypot(dx, dy)
-            yaw = math.atan2(dy, dx)
+        self._geom_ids = None
+        for i, box in enumerate(boxes):
+            yaw = box.yaw
             quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
             self._geoms.append(self._mjcf_root.worldbody.add(
                 "geom", name=f"wall{i}", type="box",
-                size=(half + WALL_HALF_THICKNESS, WALL_HALF_THICKNESS, WALL_HALF_HEIGHT),
-                pos=((x0 + x1) / 2, (y0 + y1) / 2, WALL_HALF_HEIGHT), quat=quat,
+                size=(*box.half_size, WALL_HALF_HEIGHT),
+                pos=(*box.center, WALL_HALF_HEIGHT), quat=quat,
                 contype=2, conaffinity=2, condim=1, solimp=solimp, solref=solref,
                 rgba=(0.5, 0.5, 0.5, 1)))
 
@@ -488,6 +569,23 @@ class Walls(composer.Entity):
     def geoms(self):
         return tuple(self._geoms)
 
+    def after_compile(self, physics, random_state):
+        del random_state
+        self._geom_ids = [int(physics.bind(g).element_id) for g in self._geoms]
+
+    def move(self, physics, index: int, center) -> None:
+        """Translates box ``index`` of a compiled model to ``center`` (x, y) and updates what
+        the compiler derived from its position (as ``BoxObstacle.move``): the body's inertial
+        frame and, through ``mj_setConst``, the qpos0 constants. Only for an entity of one box
+        (its body's inertial frame is that box's centre). Reset the environment afterwards."""
+        if len(self._geoms) != 1:
+            raise ValueError("only a one-box Walls entity can be moved")
+        model = physics.model
+        g = self._geom_ids[index]
+        model.geom_pos[g][:2] = center
+        model.body_ipos[int(model.geom_bodyid[g])] = model.geom_pos[g]
+        mujoco.mj_setConst(model.ptr, physics.data.ptr)
+
 
 class WallPerturbation(Perturbation):
     name = "wall"
@@ -497,8 +595,9 @@ class WallPerturbation(Perturbation):
         super().__init__(task, level)
         self._layout = layout
         self._segments = wall_segments(layout, self._level, task.start, task.goal)
+        self._boxes = [segment_box(sg) for sg in self._segments]
         robot = task.robot
-        self._prop = Walls(self._segments, solimp=robot.SOLIMP, solref=robot.contact_solref)
+        self._prop = Walls(self._boxes, solimp=robot.SOLIMP, solref=robot.contact_solref)
         task.arena.attach(self._prop)
 
     @property
@@ -508,6 +607,10 @@ class WallPerturbation(Perturbation):
     @property
     def segments(self):
         return list(self._segments)
+
+    @property
+    def boxes(self) -> list[detour.Box]:
+        return list(self._boxes)
 
     @property
     def prop(self) -> Walls:
@@ -525,9 +628,66 @@ class WallPerturbation(Perturbation):
         return d
 
 
+class BarrierPerturbation(Perturbation):
+    """The one-sided nav2d barrier (``barrier_box``): level D = how far its tip reaches across
+    the start-goal line (m). The test whose levels span SMERL's ε-ball: passing it costs the
+    best policy ``reference_returns`` (exact, precomputed) in the training world."""
+
+    name = "barrier"
+    OPTIONS = {"side": "+"}
+    level_settable = True  # the box is translated at run time; the model is not recompiled
+
+    def __init__(self, task, level: float, side: str = "+"):
+        super().__init__(task, level)
+        self._side = side
+        self._box = barrier_box(self._level, side, task.start, task.goal)
+        robot = task.robot
+        self._prop = Walls([self._box], solimp=robot.SOLIMP, solref=robot.contact_solref,
+                           name="barrier")
+        task.arena.attach(self._prop)
+
+    @property
+    def side(self) -> str:
+        return self._side
+
+    @property
+    def boxes(self) -> list[detour.Box]:
+        return [self._box]
+
+    @property
+    def prop(self) -> Walls:
+        return self._prop
+
+    @staticmethod
+    def reference_returns(levels) -> dict:
+        """The exact best returns behind the level grid: the training task's optimum and, per
+        level, the best return in the training task of a policy that passes the barrier (NaN
+        for a level off the stored grid)."""
+        passing = [BARRIER_PASSING_RETURN.get(round(float(lv), 6), math.nan) for lv in levels]
+        return {"train_optimum": NAV2D_OPTIMAL_RETURN, "passing_optimum": passing,
+                "source": "tasks/detour.py trajectory optimisation (1 mm clearance)"}
+
+    def set_level(self, physics, level: float) -> None:
+        self._level = float(level)
+        self._box = barrier_box(self._level, self._side, self._task.start, self._task.goal)
+        self._prop.move(physics, 0, self._box.center)
+
+    def is_active(self, step: int) -> bool:
+        del step
+        return True
+
+    def describe(self) -> dict:
+        d = super().describe()
+        d.update(side=self._side, reach=self._level, center=list(self._box.center),
+                 half_size=list(self._box.half_size), yaw=self._box.yaw,
+                 point_radius=self._task.robot.radius)
+        return d
+
+
 PERTURBATION_CLASSES = {
     "obstacle": ObstaclePerturbation,
     "force": ForcePerturbation,
     "motor": MotorPerturbation,
     "wall": WallPerturbation,
+    "barrier": BarrierPerturbation,
 }

@@ -19,7 +19,7 @@ _TASK_CLASSES = {
 }
 
 PERTURBATIONS = {
-    "nav2d": ("wall",),
+    "nav2d": ("barrier", "wall"),
     "cheetah_goal": ("obstacle", "force", "motor"),
     "walker_velocity": ("obstacle", "force", "motor"),
     "hopper_velocity": ("obstacle", "force", "motor"),
@@ -50,6 +50,16 @@ def levels(name: str, perturbation: str) -> np.ndarray:
     _check_name(name)
     _check_perturbation(name, perturbation)
     return perturbations.LEVELS[(name, perturbation)].copy()
+
+
+def reference_returns(name: str, perturbation: str, levels) -> dict | None:
+    """Exact best returns behind a level grid where the task knows them (the nav2d barrier:
+    ``{"train_optimum", "passing_optimum": [per level], "source"}``), else None."""
+    _check_name(name)
+    _check_perturbation(name, perturbation)
+    cls = perturbations.PERTURBATION_CLASSES[perturbation]
+    fn = getattr(cls, "reference_returns", None)
+    return None if fn is None else fn([float(x) for x in levels])
 
 
 def options(name: str, perturbation: str | None = None) -> dict:

@@ -54,7 +54,7 @@ def rootx(env):
 
 def test_registry_names_and_level_grids():
     assert tasks.TASKS == ("nav2d", "cheetah_goal", "walker_velocity", "hopper_velocity")
-    assert tasks.PERTURBATIONS["nav2d"] == ("wall",)
+    assert tasks.PERTURBATIONS["nav2d"] == ("barrier", "wall")
     for name in LOCOMOTION:
         assert tasks.PERTURBATIONS[name] == ("obstacle", "force", "motor")
     g = tasks.levels("cheetah_goal", "obstacle")
@@ -78,13 +78,13 @@ def test_registry_names_and_level_grids():
 
 @pytest.mark.parametrize("kwargs, match", [
     (dict(name="ant"), "valid tasks: nav2d, cheetah_goal"),
-    (dict(name="nav2d", perturbation="force"), "valid perturbations: wall"),
+    (dict(name="nav2d", perturbation="force"), "valid perturbations: barrier, wall"),
     (dict(name="cheetah_goal", perturbation="wall"), "obstacle, force, motor"),
     (dict(name="cheetah_goal", perturbation="force", level=2000.0), r"\[100, 1900\]"),
     (dict(name="cheetah_goal", perturbation="force", level=0.0), r"\[100, 1900\]"),
     (dict(name="walker_velocity", perturbation="obstacle", level=-0.1), r"\[0, 0.575\]"),
     (dict(name="nav2d", perturbation="wall", level=float("nan")), r"\[0, 3\]"),
-    (dict(name="nav2d", level=1.0), "without a perturbation; choose one of wall"),
+    (dict(name="nav2d", level=1.0), "without a perturbation; choose one of barrier, wall"),
     (dict(name="nav2d", colour="red"), "valid options: backend"),
     (dict(name="cheetah_goal", perturbation="motor", level=10, mode="pulse"),
      "valid options: backend"),
@@ -692,11 +692,11 @@ def test_walls_block_a_straight_line_controller(layout):
     assert steps == 100 and ts.discount == 1.0  # blocked until the time limit
     p = ts.observation["point/position"]
     assert np.linalg.norm(p - env.task.goal) > 2.0
-    # stopped at the wall (point radius 0.25 + half-thickness 0.02), not inside it
+    # stopped at the wall (point radius 0.25 + half-thickness 0.1), not inside it
     m = (env.task.start + env.task.goal) / 2
     u = (env.task.goal - env.task.start) / np.linalg.norm(env.task.goal - env.task.start)
     gap = float((m - p) @ u)
-    assert 0.25 < gap < 0.28
+    assert 0.34 < gap < 0.38
     json.dumps(env.perturbation.describe())
 
 
