@@ -40,7 +40,13 @@ RARL_BUDGET_FACTOR = 5  # the paper trains RARL for 5x the env steps of SAC
 # effectively applied (docs/tasks.md).
 EVAL_CONDITIONS = {
     "nav2d": {
+        # the barrier from either side of the start-goal line (latents come in mirror bundles)
+        "barrier_plus": ("barrier", {"side": "+"}),
+        "barrier_minus": ("barrier", {"side": "-"}),
+        # the walls: most of their levels cost far more than ε to pass (the harder regime)
         "wall": ("wall", {"layout": "center"}),
+        "wall_offset": ("wall", {"layout": "offset"}),
+        "wall_u": ("wall", {"layout": "u"}),
     },
     "cheetah_goal": {
         "obstacle": ("obstacle", {}),

@@ -12,12 +12,16 @@ below and titled by ``condition_label`` (``force (pulse)``). Outputs (PNG + mark
   official plotting script) and a bootstrap 95% CI over seeds in the table (Figure 5);
 - ``latents_<task>_<perturbation>_<run>.md``: per-latent selection means per level with the
   selected latent marked (Tables 4-9);
-- ``suboptimality_<task>_<perturbation>.png``: SMERL's reported return against the sub-optimality
-  of the selected latent on the unperturbed task, max_z R(z) − R(selected), a proxy for
-  R_M(π*_M) − R_M(π*_M') (Figure 8);
+- ``suboptimality_<task>_<perturbation>.png`` (Figure 8): where the evaluation carries the exact
+  ``reference_returns`` of its level grid (the nav2d barrier), every method's reported return
+  against the exact cost of passing each level, R_M(π*_M) − R_M(π*_M′), in units of SMERL's ε,
+  with the ε-ball's edge marked (``passing_cost_plot``); elsewhere
+  SMERL's reported return against the sub-optimality of the selected latent on the unperturbed
+  task, max_z R(z) − R(selected), a proxy for that quantity;
 - ``sensitivity_<task>_<perturbation>_{alpha,eps}.png``: SMERL curves per α (ε fixed) and per ε
   (α fixed) when the runs vary them (Figures 6-7);
-- ``paths_<task>_<run>.png``: each latent's torso/point path from a recording (the README picture).
+- ``paths_<task>_<run>.png``: each latent's torso/point path from a recording (the README
+  picture); for planar tasks one panel per recording, with the perturbation's boxes drawn.
 """
 
 from __future__ import annotations
@@ -46,6 +50,7 @@ METHOD_STYLE = {  # official plotting script's markers; SMERL black and thick
 PERTURBATION_XLABEL = {
     "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
     "motor": "motor-failure duration (steps)", "wall": "wall half-length",
+    "barrier": "barrier reach D across the start-goal line (m)",
 }
 
 
@@ -74,12 +79,20 @@ def load_run(workdir: str) -> dict:
     for p in sorted(glob.glob(os.path.join(workdir, "eval", "*.json"))):
         with open(p) as f:
             evals[os.path.splitext(os.path.basename(p))[0]] = json.load(f)
-    paths = None
     found = sorted(glob.glob(os.path.join(workdir, "recordings", "*.paths.npz")),
                    key=lambda p: (not p.endswith("train.paths.npz"), p))  # the training task first
-    if found:
-        with np.load(found[0]) as data:
-            paths = {int(k.split("_")[1]): data[k] for k in data.files if k.startswith("latent_")}
+    recordings = []
+    for p in found:
+        with np.load(p) as data:
+            name = os.path.basename(p)[:-len(".paths.npz")]
+            recordings.append({
+                "name": name,
+                "level": float(data["level"]) if "level" in data.files else None,
+                "paths": {int(k.split("_")[1]): data[k] for k in data.files
+                          if k.startswith("latent_")},
+                "outlines": [data[k] for k in sorted(
+                    (k for k in data.files if k.startswith("outline_")),
+                    key=lambda k: int(k.split("_")[1]))]})
     agent = cfg.get("agent", {})
     return {
         "workdir": workdir,
@@ -88,9 +101,11 @@ def load_run(workdir: str) -> dict:
         "seed": int(cfg.get("seed", 0)),
         "alpha": agent.get("alpha"),
         "eps_fraction": agent.get("eps_fraction"),
+        "r_sac": agent.get("r_sac"),
         "label": os.path.basename(os.path.normpath(workdir)),
         "evals": evals,
-        "paths": paths,
+        "paths": recordings[0]["paths"] if recordings else None,
+        "recordings": recordings,
     }
 
 
@@ -137,20 +152,80 @@ def _method_order(methods: Iterable[str]) -> list[str]:
     return sorted(methods, key=lambda m: (known.index(m) if m in known else len(known), m))
 
 
-def robustness_table(agg: dict, task: str, perturbation: str) -> str:
+def epsilon(runs: Iterable[dict], task: str) -> tuple[float, float] | None:
+    """(ε, threshold) of the task's SMERL runs: ε = eps_fraction·|R_SAC|, threshold R_SAC − ε
+    (None without a SMERL run that holds R_SAC; ValueError if they disagree)."""
+    found = {(float(r["eps_fraction"]) * abs(float(r["r_sac"])),
+              float(r["r_sac"]) - float(r["eps_fraction"]) * abs(float(r["r_sac"])))
+             for r in runs if r["task"] == task and r["method"] == "smerl"
+             and r.get("r_sac") is not None and r.get("eps_fraction")}
+    if len(found) > 1:
+        raise ValueError(f"{task}: SMERL runs with different R_SAC or ε: {sorted(found)}")
+    return next(iter(found), None)
+
+
+def passing_costs(runs: Iterable[dict], task: str, perturbation: str) -> np.ndarray | None:
+    """Per level, the exact cost of passing it (train optimum − best passing return) from the
+    evaluations' ``reference_returns``, or None where they carry none."""
+    refs = [r["evals"][perturbation].get("reference_returns") for r in runs
+            if r["task"] == task and perturbation in r["evals"]]
+    refs = [x for x in refs if x]
+    if not refs:
+        return None
+    return float(refs[0]["train_optimum"]) - np.asarray(refs[0]["passing_optimum"], float)
+
+
+def robustness_table(agg: dict, task: str, perturbation: str, costs=None, eps=None) -> str:
     methods = _method_order(agg)
     levels = agg[methods[0]]["levels"]
-    head = "| level | " + " | ".join(
+    extra = costs is not None
+    cost_head = (" passing cost" + (" (ε)" if eps else "") + " |") if extra else ""
+    head = "| level |" + cost_head + " " + " | ".join(
         f"{METHOD_LABELS.get(m, m)} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
     lines = [f"### {task} + {condition_label(perturbation)}: reported return of the selected "
              "latent",
-             "", "mean over seeds [bootstrap 95% CI]", "", head,
-             "|---|" + "---|" * len(methods)]
+             "", "mean over seeds [bootstrap 95% CI]"
+             + ("; passing cost: the exact return a policy loses in the training task to pass "
+                "the level untouched" + (f", in units of ε = {eps[0]:.3f}" if eps else "")
+                if extra else ""), "", head,
+             "|---|" + ("---|" if extra else "") + "---|" * len(methods)]
     for j, lv in enumerate(levels):
         cells = [f"{agg[m]['mean'][j]:.1f} [{agg[m]['ci_lo'][j]:.1f}, {agg[m]['ci_hi'][j]:.1f}]"
                  for m in methods]
-        lines.append(f"| {lv:g} | " + " | ".join(cells) + " |")
+        cost = ""
+        if extra:
+            cost = f" {costs[j] / eps[0]:.2f} |" if eps else f" {costs[j]:.3f} |"
+        lines.append(f"| {lv:g} |{cost} " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path: str) -> str:
+    """Figure 8 with the exact x axis: every method's reported return against the cost of
+    passing each level (in ε where SMERL's ε is known), the ε-ball's edge (cost = ε) marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    unit = eps[0] if eps else 1.0
+    x = np.asarray(costs) / unit
+    fig, ax = plt.subplots(figsize=(6.5, 4))
+    for m in _method_order(agg):
+        a = agg[m]
+        ax.plot(x, a["mean"], label=METHOD_LABELS.get(m, m), **METHOD_STYLE.get(m, {}))
+        ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.2,
+                        color=METHOD_STYLE.get(m, {}).get("color"))
+    if eps:
+        ax.axvline(1.0, color="gray", linestyle="--", label="cost = ε (ε-ball edge)")
+    ax.set_xlabel("exact cost of passing, R_M(π*_M) − R_M(π*_M′)"
+                  + (" (units of ε)" if eps else ""))
+    ax.set_ylabel("episode return (selected latent)")
+    ax.set_title(f"{task} + {condition_label(perturbation)}")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
 
 
 def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
@@ -271,32 +346,52 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
 
 
 def paths_plot(run: dict, path: str) -> str | None:
-    if not run.get("paths"):
+    """Each latent's path: planar tasks get one panel per recording (the training task first),
+    world axes, the perturbation's boxes filled where they are and, on the training-task panel,
+    the first perturbed recording's boxes dashed (where they would stand); other tasks one
+    panel of torso height against x."""
+    recordings = run.get("recordings") or (
+        [{"name": "train", "level": None, "paths": run["paths"], "outlines": []}]
+        if run.get("paths") else [])
+    if not recordings:
         return None
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.patches import Polygon
 
     from smerl_dmc.recording import latent_color
 
     planar = run["task"] == "nav2d"
-    fig, ax = plt.subplots(figsize=(5, 5) if planar else (8, 3))
-    for k, xyz in sorted(run["paths"].items()):
-        xy = xyz[:, [0, 1]] if planar else xyz[:, [0, 2]]
-        ax.plot(xy[:, 0], xy[:, 1], color=latent_color(k) / 255, label=f"z={k}", linewidth=2)
-        ax.plot(xy[-1, 0], xy[-1, 1], "o", color=latent_color(k) / 255)
-    if planar:
-        ax.plot([0], [0], "ks")
-        ax.add_patch(__import__("matplotlib.patches").patches.Circle(
-            (3.5, 3.5), 0.5, fill=False, linestyle="--", color="gray"))
-        ax.set_aspect("equal")
-        ax.set_xlim(-4, 4)
-        ax.set_ylim(-4, 4)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y" if planar else "torso z")
-    ax.set_title(f"{run['label']}: latent paths")
-    ax.legend(fontsize=8)
+    if not planar:
+        recordings = recordings[:1]
+    n = len(recordings)
+    fig, axes = plt.subplots(1, n, figsize=(5 * n, 5) if planar else (8, 3), squeeze=False)
+    ghost = next((r["outlines"] for r in recordings if r["outlines"]), [])
+    for ax, rec in zip(axes[0], recordings, strict=True):
+        for k, xyz in sorted(rec["paths"].items()):
+            xy = xyz[:, [0, 1]] if planar else xyz[:, [0, 2]]
+            ax.plot(xy[:, 0], xy[:, 1], color=latent_color(k) / 255, label=f"z={k}",
+                    linewidth=2)
+            ax.plot(xy[-1, 0], xy[-1, 1], "o", color=latent_color(k) / 255)
+        if planar:
+            for o in rec["outlines"]:
+                ax.add_patch(Polygon(o, closed=True, color="0.4", alpha=0.8))
+            if not rec["outlines"]:
+                for o in ghost:
+                    ax.add_patch(Polygon(o, closed=True, fill=False, linestyle="--",
+                                         edgecolor="0.4"))
+            first = next(iter(rec["paths"].values()))
+            ax.plot(first[0, 0], first[0, 1], "ks")
+            ax.set_aspect("equal")
+            ax.set_xlim(-1, 4.5)
+            ax.set_ylim(-1, 4.5)
+        where = "training task" if rec["name"] == "train" else rec["name"].replace("_", " ")
+        ax.set_title(f"{run['label']}: {where}", fontsize=9)
+        ax.set_xlabel("x")
+        ax.set_ylabel("y" if planar else "torso z")
+        ax.legend(fontsize=7)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -311,11 +406,15 @@ def make_report(runs: list[dict], out: str) -> dict[str, list[str]]:
     md = ["# SMERL report", ""]
     for task, pert in tasks_perts:
         agg = aggregate(runs, task, pert)
-        md.append(robustness_table(agg, task, pert))
+        costs, eps = passing_costs(runs, task, pert), epsilon(runs, task)
+        md.append(robustness_table(agg, task, pert, costs, eps))
         written["png"].append(robustness_plot(agg, task, pert,
                                               os.path.join(out, f"robustness_{task}_{pert}.png")))
-        sub = suboptimality_plot(runs, task, pert, os.path.join(out,
-                                                                f"suboptimality_{task}_{pert}.png"))
+        sub_path = os.path.join(out, f"suboptimality_{task}_{pert}.png")
+        if costs is not None:
+            sub = passing_cost_plot(agg, task, pert, costs, eps, sub_path)
+        else:
+            sub = suboptimality_plot(runs, task, pert, sub_path)
         if sub:
             written["png"].append(sub)
         written["png"].extend(sensitivity_plots(runs, task, pert, out))

@@ -140,3 +140,57 @@ def test_force_conditions_and_old_force_files_are_labelled_and_loaded(tmp_path):
         == [-1.0, -2.0, -3.0]
     assert report.aggregate(runs, "cheetah_goal", "force")["smerl"]["mean"].tolist() \
         == [4.0, 5.0, 6.0]
+
+
+def test_exact_passing_costs_become_the_figure8_axis_in_units_of_epsilon(tmp_path):
+    ref = {"train_optimum": -6.0, "passing_optimum": [-6.1, -6.5, -7.0]}
+    dirs = []
+    for method, seed in (("sac", 0), ("smerl", 0), ("smerl", 1)):
+        wd = write_run(tmp_path / "runs", f"{method}-s{seed}", task="nav2d", method=method,
+                       seed=seed, reported=[-6.2, -6.6, -300.0], select_means=[[-6.2]] * 3,
+                       perturbation="barrier_plus")
+        path = os.path.join(wd, "eval", "barrier_plus.json")
+        ev = json.load(open(path))
+        ev["reference_returns"] = ref
+        json.dump(ev, open(path, "w"))
+        cfg_path = os.path.join(wd, "config.json")
+        cfg = json.load(open(cfg_path))
+        cfg["agent"].update(r_sac=-8.0, eps_fraction=0.05)
+        json.dump(cfg, open(cfg_path, "w"))
+        dirs.append(wd)
+    runs = [report.load_run(d) for d in dirs]
+    np.testing.assert_allclose(report.passing_costs(runs, "nav2d", "barrier_plus"),
+                               [0.1, 0.5, 1.0])
+    eps, threshold = report.epsilon(runs, "nav2d")
+    assert eps == pytest.approx(0.4) and threshold == pytest.approx(-8.4)
+    table = report.robustness_table(report.aggregate(runs, "nav2d", "barrier_plus"), "nav2d",
+                                    "barrier_plus", report.passing_costs(runs, "nav2d",
+                                                                         "barrier_plus"),
+                                    (eps, threshold))
+    rows = [line for line in table.splitlines() if line.startswith("| 0")]
+    assert [row.split("|")[2].strip() for row in rows] == ["0.25", "1.25", "2.50"]
+    written = report.make_report(runs, str(tmp_path / "out"))
+    assert str(tmp_path / "out" / "suboptimality_nav2d_barrier_plus.png") in written["png"]
+    # SMERL runs that disagree on R_SAC cannot share one ε
+    runs[2]["r_sac"] = -9.0
+    with pytest.raises(ValueError, match="different R_SAC"):
+        report.epsilon(runs, "nav2d")
+
+
+def test_planar_paths_figure_draws_the_recorded_boxes(tmp_path):
+    rec = tmp_path / "run" / "recordings"
+    rec.mkdir(parents=True)
+    (tmp_path / "run" / "config.json").write_text(json.dumps(
+        {"task": "nav2d", "method": "smerl", "seed": 0, "agent": {}}))
+    path = np.array([[0.0, 0.0, 0.3], [1.0, 1.0, 0.3]])
+    square = np.array([[1.0, 1.0], [2.0, 1.0], [2.0, 2.0], [1.0, 2.0]])
+    np.savez(rec / "train.paths.npz", latent_0=path, condition=np.array("train"),
+             level=np.array(0.0))
+    np.savez(rec / "barrier_plus_0.1.paths.npz", latent_0=path, outline_0=square,
+             condition=np.array("barrier_plus"), level=np.array(0.1))
+    run = report.load_run(str(tmp_path / "run"))
+    assert [r["name"] for r in run["recordings"]] == ["train", "barrier_plus_0.1"]
+    np.testing.assert_array_equal(run["recordings"][1]["outlines"][0], square)
+    assert run["recordings"][1]["level"] == 0.1
+    out = report.paths_plot(run, str(tmp_path / "paths.png"))
+    assert out and os.path.getsize(out) > 0
