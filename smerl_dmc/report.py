@@ -94,6 +94,10 @@ def load_run(workdir: str) -> dict:
                     (k for k in data.files if k.startswith("outline_")),
                     key=lambda k: int(k.split("_")[1]))]})
     agent = cfg.get("agent", {})
+    final = None
+    if os.path.exists(os.path.join(workdir, "final.json")):
+        with open(os.path.join(workdir, "final.json")) as f:
+            final = json.load(f)
     return {
         "workdir": workdir,
         "task": cfg["task"],
@@ -106,7 +110,69 @@ def load_run(workdir: str) -> dict:
         "evals": evals,
         "paths": recordings[0]["paths"] if recordings else None,
         "recordings": recordings,
+        "final": final,
+        "training": training_summary(os.path.join(workdir, "metrics.csv")),
     }
+
+
+def training_summary(metrics_csv: str, last_fraction: float = 0.2) -> dict | None:
+    """Per latent, over the training episodes of the last ``last_fraction`` of env steps: the
+    number of episodes, their mean task return and the fraction whose gate was open (SMERL's
+    diversity reward applied). None without a metrics file."""
+    import csv
+
+    if not os.path.exists(metrics_csv):
+        return None
+    with open(metrics_csv, newline="") as f:
+        rows = [r for r in csv.DictReader(f) if r.get("row") == "episode"]
+    if not rows:
+        return None
+    last = max(float(r["env_steps"]) for r in rows)
+    since = (1.0 - last_fraction) * last
+    per: dict[int, list[tuple[float, float]]] = defaultdict(list)
+    for r in rows:
+        if float(r["env_steps"]) > since:
+            gate = r.get("gate_open", "")
+            per[int(r.get("latent") or 0)].append(
+                (float(r["task_return"]), float(gate) if gate not in ("", "nan") else np.nan))
+    return {"since_env_steps": since, "latents": {
+        z: {"episodes": len(v), "mean_return": float(np.mean([x[0] for x in v])),
+            "gate_open_fraction": float(np.nanmean([x[1] for x in v]))
+            if not all(np.isnan(x[1]) for x in v) else None}
+        for z, v in sorted(per.items())}}
+
+
+def run_summary_table(runs: Iterable[dict]) -> str:
+    """Per run and latent: deterministic and stochastic returns on the training task
+    (final.json), and the last training episodes' mean return and gate-open fraction."""
+    lines = ["### Runs: per-latent returns on the training task and the gate", "",
+             "det.: mean deterministic return (final.json); stoch.: mean of fresh stochastic "
+             "episodes; train: mean return of the training episodes in the last 20% of steps; "
+             "gate: fraction of those episodes with the gate open (SMERL's threshold reached)",
+             "", "| run | threshold | latent | det. | stoch. | train | gate |",
+             "|---|---|---|---|---|---|---|"]
+    for r in sorted(runs, key=lambda r: (r["task"], _method_rank(r["method"]), r["label"])):
+        final, training = r.get("final") or {}, r.get("training") or {}
+        det = final.get("latent_returns") or []
+        sto = final.get("stochastic_returns") or []
+        thr = final.get("threshold")
+        lat = (training.get("latents") or {})
+        for z in range(max(len(det), len(lat))):
+            t = lat.get(z, {})
+            gate = t.get("gate_open_fraction")
+            cells = [r["label"] if z == 0 else "",
+                     (f"{thr:.2f}" if thr is not None else "—") if z == 0 else "", str(z),
+                     f"{det[z]:.2f}" if z < len(det) else "—",
+                     f"{sto[z]:.2f}" if z < len(sto) else "—",
+                     f"{t['mean_return']:.2f}" if t else "—",
+                     f"{gate:.0%}" if gate is not None and r["method"] == "smerl" else "—"]
+            lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _method_rank(method: str) -> int:
+    known = list(METHOD_LABELS)
+    return known.index(method) if method in known else len(known)
 
 
 def bootstrap_ci(values: Sequence[float], *, n_boot: int = 2000, level: float = 0.95,
@@ -427,6 +493,8 @@ def make_report(runs: list[dict], out: str) -> dict[str, list[str]]:
                 written["md"].append(p)
                 if r["method"] == "smerl":
                     md.append(table)
+    if any(r.get("final") for r in runs):
+        md.append(run_summary_table(runs))
     for r in runs:
         p = paths_plot(r, os.path.join(out, f"paths_{r['task']}_{r['label']}.png"))
         if p:

@@ -194,3 +194,16 @@ def test_planar_paths_figure_draws_the_recorded_boxes(tmp_path):
     assert run["recordings"][1]["level"] == 0.1
     out = report.paths_plot(run, str(tmp_path / "paths.png"))
     assert out and os.path.getsize(out) > 0
+
+
+def test_training_summary_counts_gate_openings_of_the_last_steps(tmp_path):
+    path = tmp_path / "metrics.csv"
+    rows = ["row,episode,env_steps,task_return,latent,gate_open"]
+    for i in range(10):  # episodes every 100 steps: the last 20% are steps > 800
+        rows.append(f"episode,{i + 1},{(i + 1) * 100},{-i},{i % 2},{int(i >= 8 and i % 2 == 0)}")
+    rows.append("interval,,1000,,,")
+    path.write_text("\n".join(rows) + "\n")
+    s = report.training_summary(str(path))
+    assert s["since_env_steps"] == 800
+    assert s["latents"][0] == {"episodes": 1, "mean_return": -8.0, "gate_open_fraction": 1.0}
+    assert s["latents"][1] == {"episodes": 1, "mean_return": -9.0, "gate_open_fraction": 0.0}
