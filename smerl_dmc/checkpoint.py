@@ -15,13 +15,15 @@ from __future__ import annotations
 
 import os
 import pickle
-import tempfile
+import re
 import zipfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+
+from smerl_dmc import files
 
 FORMAT = "smerl_dmc.checkpoint"
 VERSION = 1
@@ -74,21 +76,48 @@ def _decode(obj: Any) -> Any:
     return obj
 
 
+class _Writer:
+    """The file torch.save streams into, remembering the OSError of a failed write."""
+
+    def __init__(self, f):
+        self._f = f
+        self.error: OSError | None = None
+
+    def write(self, data) -> int:
+        try:
+            return self._f.write(data)
+        except OSError as err:
+            self.error = err
+            raise
+
+    def flush(self) -> None:
+        self._f.flush()
+
+
 def save(path: str | os.PathLike, state: dict) -> None:
     """Atomically write ``state`` to ``path`` (parent directories are created)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     payload = {"format": FORMAT, "version": VERSION, "state": _encode(state)}
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    fd, tmp = files.temp_beside(path)
     try:
         with os.fdopen(fd, "wb") as f:
-            torch.save(payload, f)
+            writer = _Writer(f)
+            try:
+                torch.save(payload, writer)
+            except RuntimeError:
+                if writer.error is not None:  # torch hides a failed write (a full disk) in an
+                    raise writer.error from None  # obscure RuntimeError: raise the OSError
+                raise
             f.flush()
             os.fsync(f.fileno())
+        files.fault_point()
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.strerror:  # name the checkpoint, not the temp file
+            raise OSError(err.errno, err.strerror, str(path)) from None
         raise
     try:  # make the rename itself durable
         dir_fd = os.open(path.parent, os.O_RDONLY)
@@ -100,6 +129,23 @@ def save(path: str | os.PathLike, state: dict) -> None:
         pass
 
 
+def _load_failure(err: BaseException) -> str:
+    """Why ``torch.load(weights_only=True)`` refused a file, in one line. torch's own message
+    for a refused object advises loading with ``weights_only=False``: exactly wrong for a file
+    of unknown origin, so only the refused object is named."""
+    text = re.sub(r"\x1b\[[0-9;]*m", "", str(err)).strip()
+    if "weights_only" in text or "Weights only load failed" in text:
+        reason = next((line.strip() for line in text.splitlines()
+                       if line.strip().startswith(("WeightsUnpickler error",
+                                                   "Trying to load unsupported"))), "")
+        reason = reason.removeprefix("WeightsUnpickler error:").strip()
+        return ("it holds objects other than tensors and plain containers, which are never "
+                "unpickled, so it was not written by smerl_dmc" + (f" ({reason})" if reason
+                                                                   else ""))
+    first_line = text.splitlines()[0] if text else type(err).__name__
+    return f"corrupt or truncated ({first_line})"
+
+
 def load(path: str | os.PathLike) -> dict:
     """Read a checkpoint written by ``save``; raises ``CheckpointError`` on anything else."""
     path = Path(path)
@@ -109,11 +155,8 @@ def load(path: str | os.PathLike) -> dict:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, RuntimeError, EOFError, zipfile.BadZipFile, ValueError,
             OSError, AttributeError, TypeError, KeyError, IndexError) as err:
-        first_line = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        raise CheckpointError(
-            f"{path} is not a readable smerl_dmc checkpoint (corrupt, truncated, or it holds "
-            f"objects other than tensors and plain containers, which are never unpickled): "
-            f"{first_line}") from None
+        raise CheckpointError(f"{path} is not a readable smerl_dmc checkpoint: "
+                              f"{_load_failure(err)}") from None
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise CheckpointError(f"{path} is a torch file but not a smerl_dmc checkpoint "
                               f"(no '{FORMAT}' format marker)")

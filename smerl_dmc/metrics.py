@@ -17,9 +17,10 @@ from __future__ import annotations
 import csv
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Mapping
 from pathlib import Path
+
+from smerl_dmc import files
 
 # Keys whose values depend on wall-clock time (excluded when comparing resumed runs).
 TIMING_KEYS = ("steps_per_second", "wall_time")
@@ -98,12 +99,17 @@ class CsvLogger:
 
     def _rewrite(self, rows: list[Mapping], fieldnames: list[str]) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp",
-                                   dir=self.path.parent)
-        with os.fdopen(fd, "w", newline="") as f:
-            writer = csv.writer(f)
-            writer.writerow(fieldnames)
-            for r in rows:
-                writer.writerow([r.get(key, "") for key in fieldnames])
-        os.replace(tmp, self.path)
+        fd, tmp = files.temp_beside(self.path)
+        try:
+            with os.fdopen(fd, "w", newline="") as f:
+                writer = csv.writer(f)
+                writer.writerow(fieldnames)
+                for r in rows:
+                    writer.writerow([r.get(key, "") for key in fieldnames])
+            files.fault_point()
+            os.replace(tmp, self.path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
         self.fieldnames = list(fieldnames)
