@@ -17,6 +17,8 @@ Defaults are the paper's continuous-control values (appendix Table 3); ``PAPER_N
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -86,6 +88,7 @@ class DiversityConfig:
                 setattr(self, name, tuple(value))
         if self.method not in METHODS:
             raise ValueError(f"unknown method {self.method!r}; valid methods: {', '.join(METHODS)}")
+        _check_types(self)
         checks = {
             "num_latents": self.num_latents >= 1,
             "batch_size": self.batch_size >= 1,
@@ -102,7 +105,9 @@ class DiversityConfig:
             "buffer_size": self.buffer_size is None or self.buffer_size >= 1,
             "init_temperature": self.init_temperature > 0,
             "num_threads": self.num_threads >= 0,
-            "hidden_sizes": all(int(h) >= 1 for h in self.hidden_sizes),
+            "hidden_sizes": all(h >= 1 for h in self.hidden_sizes),
+            "discriminator_hidden_sizes": all(h >= 1 for h in
+                                              self.discriminator_hidden_sizes or ()),
             "log_std_min": self.log_std_min < self.log_std_max,
         }
         bad = [name for name, ok in checks.items() if not ok]
@@ -149,6 +154,49 @@ class DiversityConfig:
     def from_dict(cls, values: Mapping[str, Any]) -> DiversityConfig:
         _check_fields(values)
         return cls(**dict(values))
+
+
+_INTS = ("num_latents", "batch_size", "updates_per_step", "learning_starts", "max_episode_steps",
+         "buffer_episodes", "num_threads")
+_OPTIONAL_INTS = ("buffer_size",)
+_FLOATS = ("task_weight", "alpha", "eps_fraction", "learning_rate", "gamma", "tau",
+           "init_temperature", "log_std_min", "log_std_max")
+_OPTIONAL_FLOATS = ("threshold", "r_sac", "target_entropy")
+_BOOLS = ("gate", "bf16")
+_SIZES = ("hidden_sizes", "discriminator_hidden_sizes")
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_finite(value) -> bool:
+    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def _check_types(cfg: DiversityConfig) -> None:
+    """Every field has its kind of value: integers, finite numbers (no NaN or infinity: a NaN
+    R_SAC would shut the gate for good), booleans, tuples of integers, strings."""
+    bad = [f"{n}={getattr(cfg, n)!r} (an integer)" for n in _INTS if not _is_int(getattr(cfg, n))]
+    bad += [f"{n}={getattr(cfg, n)!r} (an integer or None)" for n in _OPTIONAL_INTS
+            if getattr(cfg, n) is not None and not _is_int(getattr(cfg, n))]
+    bad += [f"{n}={getattr(cfg, n)!r} (a finite number)" for n in _FLOATS
+            if not _is_finite(getattr(cfg, n))]
+    bad += [f"{n}={getattr(cfg, n)!r} (a finite number or None)" for n in _OPTIONAL_FLOATS
+            if getattr(cfg, n) is not None and not _is_finite(getattr(cfg, n))]
+    bad += [f"{n}={getattr(cfg, n)!r} (True or False)" for n in _BOOLS
+            if not isinstance(getattr(cfg, n), bool)]
+    bad += [f"{n}={getattr(cfg, n)!r} (positive integers)" for n in _SIZES
+            if getattr(cfg, n) is not None and not all(_is_int(h) for h in getattr(cfg, n))]
+    bad += [f"{n}={getattr(cfg, n)!r} (strings)"
+            for n in ("observation_keys", "discriminator_keys")
+            if getattr(cfg, n) is not None and not all(isinstance(k, str)
+                                                       for k in getattr(cfg, n))]
+    if not isinstance(cfg.device, str):
+        bad.append(f"device={cfg.device!r} (a string)")
+    if bad:
+        raise ValueError("invalid DiversityConfig values: " + ", ".join(bad))
 
 
 def _check_fields(values: Mapping[str, Any]) -> None:

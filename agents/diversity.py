@@ -158,6 +158,13 @@ class DiversityAgent:
         self._target_params = list(self.target_critic.parameters())
         self._eye = torch.eye(k, device=self.device)
         self._train_discriminator = k > 1
+        # update()'s keys that are numbers whenever learning runs (a NaN there is divergence;
+        # the others are NaN by design for some methods): smerl_dmc.loop checks them.
+        self.finite_stat_keys = tuple(
+            key for key in STAT_KEYS
+            if (key not in ("discriminator_loss", "discriminator_accuracy")
+                or self._train_discriminator)
+            and (key not in ("intrinsic_mean", "gate_fraction") or cfg.diversity))
 
         # ---- randomness: every source seeded from `seed`, none global ----------------------
         self._gen = torch.Generator(device=self.device)          # actions, minibatches, noise

@@ -16,11 +16,18 @@ summary when it has one (latent, gate_open, intrinsic_return, ...), the means of
 starts, for the keys the agent declares in ``agent.stat_keys``), ``updates`` (how many of those
 there were), ``steps_per_second`` (env steps incl. updates per wall-clock second during the
 episode) and ``wall_time`` (seconds spent in run()).
+
+Divergence is caught where it shows first: with ``check_finite`` (the default), a non-finite
+action, an infinite value in ``update()``'s dict, or a NaN in one of the keys the agent declares
+always finite (``agent.finite_stat_keys``) raises ``NonFiniteError`` naming the env step and the
+quantity, before the step's episode row is produced. The checks read values the loop already
+holds (no random numbers, no extra device synchronisation).
 """
 
 from __future__ import annotations
 
 import collections
+import math
 import time
 from collections.abc import Callable, Mapping
 from typing import Any
@@ -31,6 +38,20 @@ import numpy as np
 from smerl_dmc.metrics import MeanAccumulator
 
 EpisodeCallback = Callable[[dict[str, Any]], Any]
+
+
+class NonFiniteError(ArithmeticError):
+    """Training diverged: ``quantity`` (an action, a loss, a parameter) was ``value`` (NaN or
+    infinite) at env step ``step`` (1-based: the step being taken)."""
+
+    def __init__(self, step: int, quantity: str, value: Any):
+        self.step, self.quantity, self.value = int(step), str(quantity), value
+        super().__init__(f"{quantity} is {value} at env step {step}")
+
+
+def _first_nonfinite(action: np.ndarray):
+    flat = np.asarray(action, dtype=np.float64).ravel()
+    return flat[~np.isfinite(flat)][0]
 
 
 def _encode_timestep(ts: dm_env.TimeStep | None) -> dict | None:
@@ -62,10 +83,12 @@ class EnvironmentLoop:
     """Runs ``agent`` on ``env``: observe_first / select_action / observe / update each step."""
 
     def __init__(self, env: dm_env.Environment, agent, *,
-                 on_episode: EpisodeCallback | None = None):
+                 on_episode: EpisodeCallback | None = None, check_finite: bool = True):
         self.env = env
         self.agent = agent
         self.on_episode = on_episode
+        self.check_finite = bool(check_finite)
+        self._finite_keys = frozenset(getattr(agent, "finite_stat_keys", ()))
         self.env_steps = 0
         self.episodes = 0
         self.wall_time = 0.0
@@ -92,10 +115,14 @@ class EnvironmentLoop:
                 self._episode_wall, self._episode_steps_timed = 0.0, 0
                 self._update_means.reset()
             action = agent.select_action(self._timestep.observation)
+            if self.check_finite and not np.isfinite(action).all():
+                raise NonFiniteError(self.env_steps + 1, "action", _first_nonfinite(action))
             self._timestep = env.step(action)
             agent.observe(action, self._timestep)
             stats = agent.update()
             if stats:
+                if self.check_finite:
+                    self._check_stats(stats)
                 self._episode_updates += 1
                 self._update_means.add(stats)
                 if not self._update_keys:
@@ -117,6 +144,12 @@ class EnvironmentLoop:
         self._episode_wall += now - t_last
         self.wall_time += now - t_last
         return finished
+
+    def _check_stats(self, stats: Mapping[str, Any]) -> None:
+        for key, value in stats.items():
+            value = float(value)
+            if math.isinf(value) or (value != value and key in self._finite_keys):
+                raise NonFiniteError(self.env_steps + 1, key, value)
 
     def _episode_row(self) -> dict[str, Any]:
         self.episodes += 1
