@@ -2,7 +2,9 @@
 
 Every launcher is one absl process. A user error (unknown task, method, perturbation or config
 key, a missing or foreign workdir) ends in one ``error: ...`` line naming what is valid and exit
-code 2, with nothing half-written (files are written to a temp name and renamed).
+code 2, with nothing half-written (files are written to a temp name and renamed); a run that
+fails once started (training diverged, a full or read-only disk) ends in one line and exit code
+1. What every failure prints and leaves behind: docs/errors.md.
 
 No launcher ignores a ``--config.X``: the ones that train (train, sweep, reproduce) validate every
 override against the config of each run before anything runs, the others refuse any override in
@@ -13,18 +15,24 @@ from __future__ import annotations
 
 import ast
 import json
+import math
 import os
 import sys
-import tempfile
 from collections.abc import Callable
 
 from absl import app
+
+from smerl_dmc import files
 
 CONFIG_PREFIX = "--config."
 
 
 class UserError(Exception):
     """A mistake in the command line or the run directory: reported in one line, exit code 2."""
+
+
+class RunFailed(Exception):
+    """A run that started and could not go on (training diverged): one line, exit code 1."""
 
 
 def split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -101,8 +109,16 @@ def apply_overrides(config, overrides: dict[str, str]):
                 raise UserError(f"unknown config key config.{key}; valid keys of {where}: "
                                 + ", ".join(valid))
             if depth == len(parts) - 1:
-                with node.unlocked():
-                    node[part] = _parse_value(text, node[part], key)
+                if hasattr(node[part], "keys"):
+                    raise UserError(f"config.{key} is a group of settings, not a value; set "
+                                    f"one of its keys (--config.{key}.KEY=...): "
+                                    + ", ".join(sorted(node[part].keys())))
+                value = _parse_value(text, node[part], key)
+                try:
+                    with node.unlocked():
+                        node[part] = value
+                except (TypeError, ValueError) as e:
+                    raise UserError(f"config.{key}: cannot set {text!r} ({e})") from None
             else:
                 node = node[part]
                 if not hasattr(node, "keys"):
@@ -148,21 +164,50 @@ def check_saved_config(workdir: str, saved: dict, config, keys) -> None:
 
 
 def atomic_write_text(path: str, text: str) -> None:
+    """Writes ``text`` to ``.<name>.<random>.tmp`` beside ``path`` and renames it over ``path``
+    (permissions follow the umask; smerl_dmc.files)."""
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)),
-                               prefix=os.path.basename(path) + ".")
+    fd, tmp = files.temp_beside(path)
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        files.fault_point()
         os.replace(tmp, path)
-    except BaseException:
+    except BaseException as err:
         if os.path.exists(tmp):
             os.unlink(tmp)
+        if isinstance(err, OSError) and err.strerror:  # name the file, not its temp
+            raise OSError(err.errno, err.strerror, path) from None
         raise
 
 
+def json_safe(obj):
+    """``obj`` with every NaN or infinite float replaced by None: JSON has no NaN, and a file
+    holding a bare ``NaN`` is not JSON (other readers refuse it)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+
+
 def atomic_write_json(path: str, obj) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+    """Writes ``obj`` as JSON atomically; non-finite floats are written as null."""
+    atomic_write_text(path, json.dumps(json_safe(obj), indent=2, sort_keys=True,
+                                       allow_nan=False) + "\n")
+
+
+def read_json(path: str, what: str, advice: str):
+    """The JSON content of ``path``; a file that is not valid JSON raises UserError naming it,
+    ``what`` it should hold and what to do (``advice``)."""
+    try:
+        with open(path) as f:
+            return json.load(f)
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise UserError(f"{path} is not valid JSON ({e}); it should hold {what}; "
+                        f"{advice}") from None
 
 
 def read_run_config(workdir: str) -> dict:
@@ -207,6 +252,16 @@ def main_with_errors(main: Callable[[list[str]], None], *,
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
             sys.exit(2)
+        except RunFailed as e:
+            print(f"error: {e}", file=sys.stderr)
+            sys.exit(1)
+        except OSError as e:  # a full or read-only disk, a missing permission
+            if not e.strerror:
+                raise
+            where = f"{e.filename}: " if e.filename else ""
+            print(f"error: {where}{e.strerror} (the files written before are kept; the run "
+                  "directory's files are never half-written)", file=sys.stderr)
+            sys.exit(1)
 
     try:
         argv, overrides = split_config_overrides(sys.argv)

@@ -49,6 +49,15 @@ def selected_conditions(config, name: str | None) -> list[str]:
     return list(dict.fromkeys(resolve(config, n) for n in names))
 
 
+def check_counts(n_select, n_report, workers) -> None:
+    """Refuses episode counts below 1 and negative worker counts (0 = every core)."""
+    for name, value, low in (("n_select", n_select, 1), ("n_report", n_report, 1),
+                             ("workers", workers, 0)):
+        if value < low:
+            raise common.UserError(f"--{name}={value} is out of range; valid: >= {low}"
+                                   + (" (0 = every core)" if name == "workers" else ""))
+
+
 def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, workers=None,
              force: bool = False, progress: bool = True) -> dict:
     """Evaluates the finished run in ``workdir`` on one evaluation condition (or the alias
@@ -60,18 +69,24 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     perturbation, cond_options = configs.eval_conditions(config.task)[condition]
     path = eval_path(workdir, condition)
     if os.path.exists(path) and not force:
-        import json
-
-        with open(path) as f:
-            return json.load(f)
-    n_select = int(n_select or config.eval.n_select)
-    n_report = int(n_report or config.eval.n_report)
-    workers = int(config.eval.workers if workers is None else workers) or os.cpu_count() or 1
+        out = common.read_json(path, f"the {condition} evaluation",
+                               "evaluate again with --force (it replaces the file)")
+        if not isinstance(out, dict):
+            raise common.UserError(f"{path} is not an evaluation (a JSON object); evaluate "
+                                   "again with --force (it replaces the file)")
+        return out
+    n_select = int(config.eval.n_select if n_select is None else n_select)
+    n_report = int(config.eval.n_report if n_report is None else n_report)
+    workers = int(config.eval.workers if workers is None else workers)
+    check_counts(n_select, n_report, workers)
+    workers = workers or os.cpu_count() or 1
     levels = [float(x) for x in tasks.levels(config.task, perturbation)]
     options = {**tasks.options(config.task, perturbation), **cond_options}
     options.pop("backend")  # the run's config.env decides the backend
     make_env = runs.eval_env_factory(config, perturbation, **cond_options)
     make_policy = functools.partial(runs.load_policy, workdir)
+    # Loaded here first: an unreadable policy.pt is one clear error, not one per worker process.
+    agent = runs.load_policy(workdir)
     label = f"{config.task}/{config.method}/s{config.seed} {condition}"
     t0 = time.perf_counter()
 
@@ -86,13 +101,14 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
         make_env, levels, make_policy=make_policy, n_select=n_select, n_report=n_report,
         seed=int(config.eval.seed), workers=workers, progress=report)
     # Every latent on the unperturbed task: sub-optimality of the selected latents (Figure 8).
-    agent = runs.load_policy(workdir)
     base = evaluation.evaluate_level(runs.eval_env_factory(config, None), agent, 0.0,
                                      evaluation.UNPERTURBED_LEVEL,
                                      n_select=n_select, n_report=1, seed=int(config.eval.seed))
     out.update({
         "task": config.task, "method": config.method, "seed": int(config.seed),
         "condition": condition, "perturbation": perturbation, "perturbation_options": options,
+        # exact best returns behind the level grid, where the task knows them (nav2d barrier)
+        "reference_returns": tasks.reference_returns(config.task, perturbation, levels),
         "unperturbed_select_means": base["select_means"],
         "unperturbed_select_returns": base["select_returns"],
     })
@@ -123,6 +139,8 @@ def main(argv):
     if common.CONFIG_OVERRIDES:
         raise common.UserError("evaluate takes no --config overrides; use its flags")
     config = runs.load_run_config(FLAGS.workdir)
+    check_counts(*(1 if v is None else v for v in (FLAGS.n_select, FLAGS.n_report)),
+                 0 if FLAGS.workers is None else FLAGS.workers)
     for p in selected_conditions(config, FLAGS.perturbation):
         evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
                  workers=FLAGS.workers, force=FLAGS.force)

@@ -16,7 +16,7 @@ import numpy as np
 from absl import flags
 
 import tasks
-from launchers import common, runs
+from launchers import common, configs, runs
 from smerl_dmc import recording
 
 FLAGS = flags.FLAGS
@@ -30,16 +30,32 @@ def default_path(workdir: str, perturbation: str | None, level: float) -> str:
 def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
            out: str | None = None, seed: int = 0, latents=None) -> str:
     config = runs.load_run_config(workdir)
+    condition = perturbation
     if perturbation is not None:
-        common.check_choice(f"perturbation for {config.task}", perturbation,
-                            tasks.PERTURBATIONS[config.task])
+        conditions = configs.eval_conditions(config.task)
+        if perturbation in conditions:  # an evaluation condition: its perturbation + options
+            perturbation, options = conditions[perturbation]
+        else:
+            common.check_choice(f"perturbation or evaluation condition for {config.task}",
+                                perturbation, list(tasks.PERTURBATIONS[config.task])
+                                + list(conditions))
+            options = runs.perturbation_options(config, perturbation)
+    else:
+        options = {}
+    if latents is not None:
+        try:
+            latents = [int(z) for z in latents]
+        except (TypeError, ValueError):
+            raise common.UserError(f"--latents must be integers (comma separated); got "
+                                   f"{','.join(map(str, latents))}") from None
     agent = runs.load_policy(workdir)
-    latents = list(range(agent.num_latents)) if latents is None else [int(z) for z in latents]
+    latents = list(range(agent.num_latents)) if latents is None else latents
     for z in latents:
         if not 0 <= z < agent.num_latents:
             raise common.UserError(f"latent {z} out of range; valid: 0..{agent.num_latents - 1}")
-    out = out or default_path(workdir, perturbation, level)
-    options = runs.perturbation_options(config, perturbation)
+    out = out or default_path(workdir, condition, level)
+    if os.path.isdir(out):
+        raise common.UserError(f"--out {out} is a directory; give a file name (F.rrd)")
     try:
         env = runs.make_env(config, perturbation=perturbation, level=level, seed=seed, **options)
     except ValueError as e:
@@ -48,13 +64,19 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
     rollouts = [recording.collect_rollout(env, agent, z, planar_xy=planar) for z in latents]
     recording.write_recording(
         out, rollouts, dt=env.control_timestep,
-        recording_id=f"{config.task}-{config.method}-s{config.seed}-{perturbation}-{level:g}",
+        recording_id=f"{config.task}-{config.method}-s{config.seed}-{condition}-{level:g}",
         properties={"task": config.task, "method": config.method, "seed": config.seed,
-                    "perturbation": perturbation, "level": level, "workdir": workdir})
+                    "perturbation": perturbation, "condition": condition, "level": level,
+                    "options": dict(options), "workdir": workdir})
     paths = out[:-4] + ".paths.npz" if out.endswith(".rrd") else out + ".paths.npz"
     tmp = paths + ".tmp.npz"
+    # (2D tasks) the outlines of the perturbation's boxes, world xy: the report draws them
+    outlines = rollouts[0].wall_outlines if rollouts else []
     np.savez(tmp, **{f"latent_{r.latent}": r.body_xyz for r in rollouts},
-             returns=np.array([r.task_return for r in rollouts]))
+             **{f"outline_{i}": o for i, o in enumerate(outlines)},
+             returns=np.array([r.task_return for r in rollouts]),
+             condition=np.array("train" if condition is None else condition),
+             level=np.array(float(level)))
     os.replace(tmp, paths)
     for r in rollouts:
         print(f"  z={r.latent}: {r.num_steps} steps, return {r.task_return:.2f}", file=sys.stderr)
@@ -65,7 +87,8 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
 def define_flags() -> None:
     """Command-line flags; defined only when this module is the program (not when imported)."""
     flags.DEFINE_string("workdir", None, "a finished training run directory")
-    flags.DEFINE_string("perturbation", None, "perturbation (default: none, the training task)")
+    flags.DEFINE_string("perturbation", None, "perturbation or evaluation condition (e.g. "
+                        "barrier_minus, force_sustained; default: none, the training task)")
     flags.DEFINE_float("level", 0.0, "perturbation level")
     flags.DEFINE_string("out", None, "output .rrd path")
     flags.DEFINE_integer("seed", 0, "environment seed of the recorded episodes")

@@ -36,10 +36,29 @@ def expand_runs(patterns) -> list[str]:
     return dirs
 
 
+def check_run_files(workdir: str) -> None:
+    """Refuses, in one line naming the file and what to do, a run whose final.json or
+    eval/<condition>.json is not valid JSON (or not a JSON object)."""
+    from launchers import runs
+
+    if runs.is_finished(workdir):
+        runs.read_final(workdir)
+    eval_dir = os.path.join(workdir, "eval")
+    for path in sorted(glob.glob(os.path.join(eval_dir, "*.json"))):
+        condition = os.path.splitext(os.path.basename(path))[0]
+        advice = (f"run launchers.evaluate --workdir={workdir} --perturbation={condition} "
+                  "--force to write it again")
+        if not isinstance(common.read_json(path, "an evaluation", advice), dict):
+            raise common.UserError(f"{path} is not an evaluation (a JSON object); {advice}")
+
+
 def make(run_dirs, out: str) -> dict:
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise common.UserError(f"--out {out} exists and is not a directory")
     records = []
     for d in run_dirs:
         common.read_run_config(d)  # refuses foreign directories with one clear line
+        check_run_files(d)
         records.append(report.load_run(d))
     if not any(r["evals"] for r in records):
         raise common.UserError("none of the runs has been evaluated (no eval/*.json); "

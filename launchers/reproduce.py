@@ -40,10 +40,13 @@ FLAGS = flags.FLAGS
 DEMO = {
     "nav2d": dict(total_steps=20_000, seeds=(0,),
                   methods=("sac", "sac_k", "diayn", "sac_diayn", "smerl"),
-                  eval={}, record=("wall", 1.0)),
+                  eval={}, conditions=("barrier_plus", "barrier_minus"),
+                  record=("barrier_plus", 0.1)),
 }
 PAPER_SEEDS = (0, 1, 2)
-RECORD_LEVEL = {"nav2d": ("wall", 1.5), "cheetah_goal": ("obstacle", 0.2),
+# The recorded perturbed world (an evaluation condition and a level). nav2d: the barrier at
+# D = 0.1 m, which stops a straight line; the best untouched detour costs 0.94 (docs/tasks.md).
+RECORD_LEVEL = {"nav2d": ("barrier_plus", 0.1), "cheetah_goal": ("obstacle", 0.2),
                 "walker_velocity": ("force", 50.0), "hopper_velocity": ("force", 50.0)}
 
 
@@ -61,8 +64,6 @@ def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str
 
     A user key is passed to the methods whose config has it (a note names the others); a key that
     none of ``methods`` has, a bad value, or a key in ``FIXED_KEYS`` raises UserError."""
-    import agents
-
     for key in user:
         if key in FIXED_KEYS:
             raise common.UserError(f"reproduce does not take --config.{key}: {FIXED_KEYS[key]}")
@@ -77,8 +78,7 @@ def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str
         overrides.update({k: v for k, v in user.items() if common.has_key(base[m], k)})
         try:
             config = common.apply_overrides(base[m], overrides)
-            cls = agents.RarlConfig if m == "rarl" else agents.DiversityConfig
-            cls.from_dict(config.agent.to_dict())
+            runs.check_config(config)  # ranges and the agent's config, as train checks them
         except (common.UserError, ValueError, TypeError) as e:
             raise common.UserError(f"{e} (in the {m} runs)") from None
         out[m] = overrides
@@ -118,9 +118,11 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         overrides = {"total_steps": p["total_steps"]}
         overrides.update({f"eval.{k}": v for k, v in p["eval"].items()})
         default_methods, default_seeds, rec = p["methods"], p["seeds"], p["record"]
+        conditions = p["conditions"]
     else:
         overrides, default_methods = {}, _default_methods()
         default_seeds, rec = PAPER_SEEDS, RECORD_LEVEL[task]
+        conditions = tuple(configs.eval_conditions(task))
     methods = tuple(methods or default_methods)
     for m in methods:
         common.check_choice("method", m, configs.ALL_METHODS)
@@ -128,7 +130,8 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         seeds = tuple(int(s) for s in (seeds or default_seeds))
     except ValueError:
         raise common.UserError(f"--seeds must be integers, got {seeds}") from None
-    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec}
+    return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec,
+            "conditions": conditions}
 
 
 def run_name(method: str, seed: int) -> str:
@@ -154,6 +157,11 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
               config_overrides: dict | None = None) -> dict:
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
+    if os.path.exists(root) and not os.path.isdir(root):
+        raise common.UserError(f"--root {root} exists and is not a directory")
+    if parallel is not None and parallel < 1:
+        raise common.UserError(f"--parallel={parallel} is out of range; valid: >= 1 (default: "
+                               "every core)")
     p = plan(task, preset, methods, seeds)
     user_overrides = dict(config_overrides or {})
     overrides = training_overrides(task, ("sac", "smerl") + p["methods"], p["overrides"],
@@ -200,7 +208,7 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     run_dirs = [d for d in run_dirs if runs.is_finished(d)]
 
     # 3. evaluate every finished run on every perturbation
-    conditions = list(configs.eval_conditions(task))
+    conditions = list(p["conditions"])
     stage(f"3/5 evaluate {len(run_dirs)} runs on {', '.join(conditions)}")
     from launchers import evaluate
 

@@ -11,6 +11,8 @@ from __future__ import annotations
 import functools
 import json
 import os
+import socket
+import sys
 
 import ml_collections
 import numpy as np
@@ -39,16 +41,121 @@ def final_path(workdir: str) -> str:
     return os.path.join(workdir, "final.json")
 
 
+def diverged_path(workdir: str) -> str:
+    return os.path.join(workdir, "diverged.json")
+
+
 def is_finished(workdir: str) -> bool:
     return os.path.exists(final_path(workdir))
 
 
 def read_final(workdir: str) -> dict:
+    """final.json of a finished run; a missing, corrupt or malformed one raises UserError
+    saying what to do (a run's last checkpoint rewrites it: ``--resume``)."""
     if not is_finished(workdir):
         raise common.UserError(f"{workdir} has not finished training (no final.json); "
                                f"run launchers.train --workdir={workdir} --resume")
-    with open(final_path(workdir)) as f:
-        return json.load(f)
+    path = final_path(workdir)
+    redo = (f"delete it and run launchers.train --workdir={workdir} --resume to write it again "
+            "from the run's last checkpoint")
+    final = common.read_json(path, "a finished run's summary", redo)
+    if not isinstance(final, dict) or not isinstance(final.get("latent_returns"), list):
+        raise common.UserError(f"{path} is not a smerl_dmc final.json (a JSON object with "
+                               f"env_steps and latent_returns); {redo}")
+    steps = final.get("env_steps")
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise common.UserError(f"{path} records no training (env_steps={steps!r}); this run "
+                               "was never trained: train it again in a new workdir")
+    return final
+
+
+MAX_SEED = 2 ** 32 - 1
+# Top-level counts and intervals of a run's config: key -> smallest valid value.
+_COUNTS = {"total_steps": 1, "checkpoint_every": 1, "log_every": 1, "final_episodes": 1,
+           "r_sac_episodes": 1, "eval.n_select": 1, "eval.n_report": 1, "eval.workers": 0,
+           "eval.seed": 0}
+
+
+def _check_int(key: str, value, low: int, high: int | None = None) -> None:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise common.UserError(f"config.{key} must be an integer; got {value!r}")
+    if value < low or (high is not None and value > high):
+        valid = f"{low}..{high}" if high is not None else f">= {low}"
+        raise common.UserError(f"config.{key}={value} is out of range; valid: {valid}")
+
+
+def check_config(config) -> None:
+    """Refuses, in one UserError naming the key and its valid range, a config that could not
+    train: every count, interval and size is range-checked (a zero or negative interval would
+    never advance; a zero budget would "finish" untrained), the agent's section is checked by
+    its config class, and the evaluation settings name real conditions. Builds nothing, writes
+    nothing."""
+    _check_int("seed", config.seed, 0, MAX_SEED)
+    for key, low in _COUNTS.items():
+        _check_int(key, common.lookup(config, key), low)
+    mode = config.eval.force_mode
+    if mode not in tasks.FORCE_MODES:
+        raise common.UserError(f"config.eval.force_mode={mode!r}; valid: "
+                               + ", ".join(tasks.FORCE_MODES))
+    for name in config.eval.perturbations:
+        try:
+            configs.resolve_condition(config.task, name, mode)
+        except ValueError as e:
+            raise common.UserError(f"config.eval.perturbations: {e}") from None
+    cls = agents.RarlConfig if config.method == "rarl" else agents.DiversityConfig
+    try:
+        cls.from_dict(config.agent.to_dict())
+    except (ValueError, TypeError) as e:
+        raise common.UserError(f"config.agent: {e}") from None
+
+
+class RunLock:
+    """The one writer of a run directory: an exclusive ``flock`` on ``DIR/.lock``, held for the
+    run's life (``with RunLock(workdir): ...``).
+
+    The kernel releases it on any exit of the holder, SIGKILL and crashes included, so a lock is
+    never stuck. The file records the holder's pid while it runs and is emptied on a clean
+    release: a free lock whose file still names a pid was left by a process that was killed or
+    crashed; it is taken over with a note. A lock held by a live process refuses the second
+    writer in one line, naming that pid."""
+
+    NAME = ".lock"
+
+    def __init__(self, workdir: str):
+        self.workdir = workdir
+        self.path = os.path.join(workdir, self.NAME)
+        self._fd: int | None = None
+
+    def __enter__(self) -> RunLock:
+        import fcntl
+
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            holder = os.pread(fd, 512, 0).decode(errors="replace").split()
+            os.close(fd)
+            pid = holder[0] if holder else "?"
+            raise common.UserError(
+                f"{self.workdir} is in use by another training process (pid {pid}): one run "
+                "directory has one writer; wait for it to end, or stop it and --resume") from None
+        previous = os.pread(fd, 512, 0).decode(errors="replace").split()
+        if previous:
+            print(f"note: {self.workdir}: the previous training process (pid {previous[0]}) "
+                  "ended without releasing the run (killed or crashed); taking it over",
+                  file=sys.stderr)
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
+        self._fd = fd
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            try:
+                os.ftruncate(self._fd, 0)  # a clean release: nothing left to take over
+            finally:
+                os.close(self._fd)  # releases the flock
+                self._fd = None
 
 
 R_SAC_DEFINITION = ("mean return of the final SAC seed-0 policy in fresh stochastic episodes on "

@@ -221,13 +221,11 @@ def run_name(task: str, method: str, seed: int, point: dict) -> str:
 
 
 def _check_agent_config(config, label: str) -> None:
-    """Builds the agent's config the way train will, so a bad value fails here, not N times."""
-    import agents
-
-    cls = agents.RarlConfig if config.method == "rarl" else agents.DiversityConfig
+    """Checks the config the way train will (ranges, the agent's config), so a bad value fails
+    here, not N times."""
     try:
-        cls.from_dict(config.agent.to_dict())
-    except (ValueError, TypeError) as e:
+        runs.check_config(config)
+    except common.UserError as e:
         raise common.UserError(f"{label}: {e}") from None
 
 

@@ -27,8 +27,8 @@ import torch
 from absl import flags
 
 from launchers import common, configs, runs
-from smerl_dmc import checkpoint, evaluation
-from smerl_dmc.loop import EnvironmentLoop
+from smerl_dmc import checkpoint, evaluation, files
+from smerl_dmc.loop import EnvironmentLoop, NonFiniteError
 from smerl_dmc.metrics import CsvLogger
 
 TRAIN_STATE = "launchers.train/1"
@@ -106,34 +106,127 @@ def latent_returns(config, agent, episodes: int) -> list[float]:
     return [float(r) for r in returns.mean(axis=1)]
 
 
-def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
-    """Trains (or resumes) the run in ``workdir``; returns final.json's content."""
-    torch.set_num_threads(max(1, int(config.agent.get("num_threads", 1)) or 1))
+def _refuse_or_finished(workdir: str, resume: bool) -> dict | None:
+    """final.json of a finished run (not retrained), or None when the run is to be trained;
+    refuses an unfinished run without ``--resume`` and a diverged one."""
     if runs.is_finished(workdir):
-        final = runs.read_final(workdir)
-        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
-              file=sys.stderr)
-        return final
+        return runs.read_final(workdir)
     ckpt_path = runs.latest_checkpoint(workdir)
     if os.path.exists(ckpt_path) and not resume:
         raise common.UserError(f"{workdir} has a checkpoint of an unfinished run; pass --resume "
                                "to continue it, or choose a new workdir")
+    marker = runs.diverged_path(workdir)
+    if os.path.exists(marker):
+        info = common.read_json(marker, "where the run diverged", f"delete {marker}")
+        info = info if isinstance(info, dict) else {}
+        raise common.UserError(
+            f"{workdir} diverged at env step {info.get('env_steps', '?')} "
+            f"({info.get('quantity', '?')} was {info.get('value', '?')}); resuming replays the "
+            "same steps into the same failure (CPU runs are deterministic): train in a new "
+            "workdir with other settings (e.g. a lower config.agent.learning_rate), or delete "
+            f"{marker} to resume anyway")
+    return None
+
+
+def _nonfinite_tensor(state, path: str = "") -> tuple[str, float] | None:
+    """The first floating-point tensor or array in a (checkpoint) state holding NaN or inf:
+    ``(its path, the value)``, or None."""
+    if isinstance(state, torch.Tensor):
+        if state.is_floating_point() and state.numel() and not bool(torch.isfinite(state).all()):
+            return path, float(state[~torch.isfinite(state)].flatten()[0])
+        return None
+    if isinstance(state, np.ndarray):
+        if state.dtype.kind == "f" and state.size and not np.isfinite(state).all():
+            return path, float(state[~np.isfinite(state)].ravel()[0])
+        return None
+    if isinstance(state, float):
+        return None if math.isfinite(state) or path.endswith(_NAN_ALLOWED) else (path, state)
+    items = (state.items() if isinstance(state, dict)
+             else enumerate(state) if isinstance(state, (list, tuple)) else ())
+    for key, value in items:
+        found = _nonfinite_tensor(value, f"{path}.{key}" if path else str(key))
+        if found:
+            return found
+    return None
+
+
+# Plain floats of a training state that are NaN by design (episode summaries, empty means).
+_NAN_ALLOWED = ("intrinsic_return", "episode_discriminator_accuracy", "reward", "discount")
+
+
+def _diverged(workdir: str, err, last_ckpt: int | None) -> common.RunFailed:
+    """Records where the run diverged (``diverged.json``) and the one-line error to raise."""
+    common.atomic_write_json(runs.diverged_path(workdir), {
+        "env_steps": err.step, "quantity": err.quantity, "value": str(err.value),
+        "checkpoint_env_steps": last_ckpt})
+    kept = (f"{runs.latest_checkpoint(workdir)} keeps the last finite state (env step "
+            f"{last_ckpt})" if last_ckpt is not None else "no checkpoint was written before it")
+    return common.RunFailed(
+        f"training diverged at env step {err.step}: {err.quantity} is {err.value}; {kept}; "
+        "--resume would replay the same steps into the same failure: train in a new workdir "
+        "with other settings (e.g. a lower config.agent.learning_rate)")
+
+
+def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
+    """Trains (or resumes) the run in ``workdir``; returns final.json's content.
+
+    Everything is checked and built (config ranges, environment, agent) before the first file
+    is written, so a refused command leaves nothing behind; then the run directory's lock
+    (``runs.RunLock``) is held until the end. A non-finite action, loss or parameter stops
+    training (``common.RunFailed``) with ``latest.pt`` still the last finite checkpoint."""
+    runs.check_config(config)
+    threads = int(config.agent.get("num_threads", 1))
+    if threads > 0:  # 0 leaves torch's default
+        torch.set_num_threads(threads)
+    if runs.is_finished(workdir):  # (the other refusals wait for the lock: a running writer
+        final = runs.read_final(workdir)  # is what a second command should hear about first)
+        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
+              file=sys.stderr)
+        return final
     if config.method == "smerl" and config.agent.get("r_sac") is None \
             and config.agent.get("threshold") is None:
         raise common.UserError("smerl needs R_SAC: pass --config.agent.r_sac=<return of a "
                                "trained SAC run> (launchers.reproduce measures it) or "
                                "--config.agent.threshold=<absolute return threshold>")
-    os.makedirs(os.path.join(workdir, "checkpoints"), exist_ok=True)
-    common.atomic_write_json(runs.config_path(workdir), runs.config_to_json(config))
-
-    env = runs.make_env(config, seed=int(config.seed))
     try:
+        env = runs.make_env(config, seed=int(config.seed))
         agent = runs.make_agent(config, env)
-    except ValueError as e:
+    except (ValueError, TypeError) as e:
         raise common.UserError(str(e)) from None
+
+    # Nothing was written so far; from here on this process is the run's one writer.
+    fresh = not os.path.exists(runs.config_path(workdir))
+    os.makedirs(workdir, exist_ok=True)
+    with runs.RunLock(workdir):
+        return _train_locked(config, workdir, env, agent, resume=resume, progress=progress,
+                             fresh=fresh)
+
+
+def _train_locked(config, workdir: str, env, agent, *, resume: bool, progress: bool,
+                  fresh: bool) -> dict:
+    final = _refuse_or_finished(workdir, resume)  # again: another writer may have finished it
+    if final is not None:
+        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
+              file=sys.stderr)
+        return final
+    wanted = runs.config_to_json(config)
+    if fresh and os.path.exists(runs.config_path(workdir)) \
+            and common.read_run_config(workdir) != wanted:
+        # another process started this directory meanwhile, with another config
+        raise common.UserError(f"{workdir} was started with another config; resume it without "
+                               "--config overrides")
+    ckpt_dir = os.path.join(workdir, "checkpoints")
+    for stale in files.remove_stale_temps(workdir) + files.remove_stale_temps(ckpt_dir):
+        print(f"{workdir}: removed {os.path.basename(stale)} (left by an interrupted write)",
+              file=sys.stderr)
+    os.makedirs(ckpt_dir, exist_ok=True)
+    common.atomic_write_json(runs.config_path(workdir), wanted)
+
+    ckpt_path = runs.latest_checkpoint(workdir)
     metrics_path = os.path.join(workdir, "metrics.csv")
     recent = collections.deque(maxlen=10)
     start_steps = 0
+    last_ckpt = None
     loop = EnvironmentLoop(env, agent)
     if resume and os.path.exists(ckpt_path):
         try:
@@ -144,7 +237,7 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
         except checkpoint.CheckpointError as e:
             raise common.UserError(f"{ckpt_path}: {e}") from None
         recent.extend(state["recent_returns"])
-        start_steps = loop.env_steps
+        start_steps = last_ckpt = loop.env_steps
         _truncate_metrics(metrics_path, start_steps)
         print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
     elif os.path.exists(metrics_path):
@@ -162,26 +255,36 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
     log_every, ckpt_every = int(config.log_every), int(config.checkpoint_every)
     t_int, steps_int = time.perf_counter(), loop.env_steps
     label = f"{config.task}/{config.method}/s{config.seed}"
-    while loop.env_steps < total:
-        next_log = (loop.env_steps // log_every + 1) * log_every
-        next_ckpt = (loop.env_steps // ckpt_every + 1) * ckpt_every
-        loop.run(min(next_log, next_ckpt, total) - loop.env_steps)
-        now = time.perf_counter()
-        if loop.env_steps % log_every == 0 or loop.env_steps == total:
-            sps = (loop.env_steps - steps_int) / max(now - t_int, 1e-9)
-            mean_ret = float(np.mean(recent)) if recent else float("nan")
-            csv_log.write({"row": "interval", "env_steps": loop.env_steps,
-                           "episode": loop.episodes, "steps_per_second": sps,
-                           "recent_return": mean_ret, "wall_time": loop.wall_time})
-            if progress:
-                eta = (total - loop.env_steps) / max(sps, 1e-9)
-                print(f"[{label}] {loop.env_steps}/{total} ({100 * loop.env_steps / total:.0f}%)"
-                      f"  {sps:.0f} steps/s  return(last {len(recent)}) {mean_ret:.2f}"
-                      f"  eta {_format_eta(eta)}", file=sys.stderr, flush=True)
-            t_int, steps_int = now, loop.env_steps
-        if loop.env_steps % ckpt_every == 0 or loop.env_steps == total:
-            checkpoint.save(ckpt_path, {"kind": TRAIN_STATE, "loop": loop.state_dict(),
-                                        "recent_returns": list(recent)})
+    try:
+        while loop.env_steps < total:
+            next_log = (loop.env_steps // log_every + 1) * log_every
+            next_ckpt = (loop.env_steps // ckpt_every + 1) * ckpt_every
+            loop.run(min(next_log, next_ckpt, total) - loop.env_steps)
+            now = time.perf_counter()
+            if loop.env_steps % log_every == 0 or loop.env_steps == total:
+                sps = (loop.env_steps - steps_int) / max(now - t_int, 1e-9)
+                mean_ret = float(np.mean(recent)) if recent else float("nan")
+                csv_log.write({"row": "interval", "env_steps": loop.env_steps,
+                               "episode": loop.episodes, "steps_per_second": sps,
+                               "recent_return": mean_ret, "wall_time": loop.wall_time})
+                if progress:
+                    eta = (total - loop.env_steps) / max(sps, 1e-9)
+                    print(f"[{label}] {loop.env_steps}/{total} "
+                          f"({100 * loop.env_steps / total:.0f}%)  {sps:.0f} steps/s  "
+                          f"return(last {len(recent)}) {mean_ret:.2f}  eta {_format_eta(eta)}",
+                          file=sys.stderr, flush=True)
+                t_int, steps_int = now, loop.env_steps
+            if loop.env_steps % ckpt_every == 0 or loop.env_steps == total:
+                state = {"kind": TRAIN_STATE, "loop": loop.state_dict(),
+                         "recent_returns": list(recent)}
+                bad = _nonfinite_tensor(state["loop"]["agent"], "agent")
+                if bad:  # never overwrite the last finite checkpoint with a diverged state
+                    raise NonFiniteError(loop.env_steps, bad[0], bad[1])
+                checkpoint.save(ckpt_path, state)
+                last_ckpt = loop.env_steps
+    except NonFiniteError as err:
+        tb.close()
+        raise _diverged(workdir, err, last_ckpt) from None
     tb.close()
     checkpoint.save(runs.policy_checkpoint(workdir), runs.policy_state(agent))
     returns = latent_returns(config, agent, int(config.final_episodes))
@@ -194,8 +297,9 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
              "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
              "stochastic_returns": [float(r) for r in stochastic.mean(axis=1)],
              "stochastic_episode_returns": [[float(r) for r in row] for row in stochastic],
-             # mean task return of the last (up to) 10 stochastic training episodes
-             "training_return": float(np.mean(recent)) if recent else float("nan"),
+             # mean task return of the last (up to) 10 stochastic training episodes (null when
+             # no episode ended: JSON has no NaN)
+             "training_return": float(np.mean(recent)) if recent else None,
              "threshold": getattr(agent, "threshold", None)}
     common.atomic_write_json(runs.final_path(workdir), final)
     if progress:
@@ -219,6 +323,10 @@ def main(argv):
     if not FLAGS.workdir:
         raise common.UserError("--workdir is required")
     workdir = FLAGS.workdir
+    if os.path.exists(workdir) and not os.path.isdir(workdir):
+        raise common.UserError(f"--workdir {workdir} exists and is not a directory")
+    if FLAGS.seed is not None and not 0 <= FLAGS.seed <= runs.MAX_SEED:
+        raise common.UserError(f"--seed={FLAGS.seed} is out of range; valid: 0..{runs.MAX_SEED}")
     if os.path.exists(runs.config_path(workdir)):
         saved = common.read_run_config(workdir)
         for name in ("task", "method", "seed"):
