@@ -27,6 +27,8 @@ Evaluation sees the protagonist only: ``act`` / ``policy`` / ``policy_state_dict
 from __future__ import annotations
 
 import dataclasses
+import math
+import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -88,10 +90,24 @@ class RarlConfig:
                     value = (value,)
                 value = tuple(value)
                 if name != "observation_keys":
+                    if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool)
+                               for v in value):
+                        raise ValueError(f"invalid RarlConfig values: {name}={value!r} "
+                                         "(positive integers)")
                     value = tuple(int(v) for v in value)
                 setattr(self, name, value)
         if self.method != "rarl":
             raise ValueError(f"RarlConfig.method must be 'rarl', got {self.method!r}")
+        bad_numbers = [f.name for f in dataclasses.fields(self)
+                      if f.type in ("int", "float") and not (
+                          isinstance(getattr(self, f.name), numbers.Real)
+                          and not isinstance(getattr(self, f.name), bool)
+                          and math.isfinite(getattr(self, f.name))
+                          and (f.type == "float" or isinstance(getattr(self, f.name),
+                                                               numbers.Integral)))]
+        if bad_numbers:
+            raise ValueError("invalid RarlConfig values: " + ", ".join(
+                f"{n}={getattr(self, n)!r} (a finite number)" for n in bad_numbers))
         checks = {
             "protagonist_iterations": self.protagonist_iterations >= 1,
             "adversary_iterations": self.adversary_iterations >= 0,
