@@ -192,6 +192,42 @@ def r_sac_record(final: dict, task: str, eps_fraction: float, source: str) -> di
     }
 
 
+def code_version() -> dict:
+    """The git commit of the code that runs (``dirty``: tracked files differ from it), or
+    nulls outside a git checkout."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        commit = subprocess.run(["git", "-C", root, "rev-parse", "HEAD"], capture_output=True,
+                                text=True, timeout=10, check=True).stdout.strip()
+        status = subprocess.run(["git", "-C", root, "status", "--porcelain",
+                                 "--untracked-files=no"], capture_output=True, text=True,
+                                timeout=10, check=True).stdout
+    except (OSError, subprocess.SubprocessError):
+        return {"commit": None, "dirty": None}
+    return {"commit": commit, "dirty": bool(status.strip())}
+
+
+def code_path(workdir: str) -> str:
+    return os.path.join(workdir, "code.json")
+
+
+def record_code_start(workdir: str, env_steps: int) -> list[dict]:
+    """Appends the running code's version and the step it starts from to ``code.json`` (one
+    entry per start or resume of the run; a fresh start replaces the file); returns the list."""
+    starts = []
+    if env_steps > 0 and os.path.exists(code_path(workdir)):
+        try:
+            with open(code_path(workdir)) as f:
+                starts = list(json.load(f).get("starts", []))
+        except (OSError, ValueError, AttributeError):
+            starts = []
+    starts.append({**code_version(), "env_steps": int(env_steps)})
+    common.atomic_write_json(code_path(workdir), {"starts": starts})
+    return starts
+
+
 def config_to_json(config: ml_collections.ConfigDict) -> dict:
     data = json.loads(config.to_json())
     data["format"] = RUN_FORMAT

@@ -242,6 +242,7 @@ def _train_locked(config, workdir: str, env, agent, *, resume: bool, progress: b
         print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
     elif os.path.exists(metrics_path):
         os.unlink(metrics_path)
+    code_starts = runs.record_code_start(workdir, start_steps)
     csv_log = CsvLogger(metrics_path)
     tb = _Tensorboard(os.path.join(workdir, "tb"), purge_step=start_steps or None)
 
@@ -300,7 +301,9 @@ def _train_locked(config, workdir: str, env, agent, *, resume: bool, progress: b
              # mean task return of the last (up to) 10 stochastic training episodes (null when
              # no episode ended: JSON has no NaN)
              "training_return": float(np.mean(recent)) if recent else None,
-             "threshold": getattr(agent, "threshold", None)}
+             "threshold": getattr(agent, "threshold", None),
+             # the code that trained it: the commit at the end, and at every (re)start
+             "code": runs.code_version(), "code_starts": code_starts}
     common.atomic_write_json(runs.final_path(workdir), final)
     if progress:
         print(f"[{label}] done: deterministic return per latent "

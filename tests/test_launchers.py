@@ -54,6 +54,12 @@ def test_train_writes_run_directory(trained):
         assert os.path.exists(os.path.join(trained, name)), name
     final = json.load(open(os.path.join(trained, "final.json")))
     assert final["env_steps"] == 600 and len(final["latent_returns"]) == 5
+    # the code that trained it: this checkout's commit, at the end and at the (one) start
+    head = subprocess.run(["git", "-C", ROOT, "rev-parse", "HEAD"], capture_output=True,
+                          text=True).stdout.strip()
+    assert final["code"]["commit"] == head and len(head) == 40
+    assert [s["env_steps"] for s in final["code_starts"]] == [0]
+    assert json.load(open(os.path.join(trained, "code.json")))["starts"] == final["code_starts"]
     rows = read_metrics(os.path.join(trained, "metrics.csv"))
     episodes = [r for r in rows if r["row"] == "episode"]
     intervals = [r for r in rows if r["row"] == "interval"]
