@@ -120,6 +120,7 @@ def test_random_kills_and_resumes_equal_an_uninterrupted_run(tmp_path):
     finals = [json.load(open(os.path.join(d, "final.json"))) for d in (straight, killed)]
     for final in finals:
         final.pop("wall_time")
+        final.pop("code_starts")  # one entry per (re)start: the killed run's history
     assert finals[0] == finals[1]
     left = [p for d in (killed, ckpt_dir) for p in os.listdir(d) if files.is_temp_name(p)]
     assert left == []
