@@ -18,6 +18,10 @@ setup(
         "numpy>=1.26",
         "matplotlib>=3.8",
         "rerun-sdk==0.41.*",
+        # the report's aggregate statistics (IQM, probability of improvement); its bootstrap
+        # library arch 7 does not import under pandas 3
+        "rliable==1.2.0",
+        "pandas>=2.0,<3",
     ],
     extras_require={
         "test": ["pytest>=8", "ruff>=0.6", "shimmy>=2.0", "gymnasium>=1.0", "imageio>=2.30",
