@@ -227,7 +227,7 @@ def test_bad_evaluate_and_report_inputs(tmp_path, trained):
     assert proc.returncode == 2 and "foreign" in proc.stderr
     proc = launch("evaluate", f"--workdir={trained}", "--perturbation=obstacle", check=False)
     assert proc.returncode == 2 and "unknown evaluation condition 'obstacle'" in proc.stderr
-    assert "valid: wall" in proc.stderr
+    assert "valid: barrier_plus, barrier_minus, wall" in proc.stderr
     proc = launch("report", f"--runs={foreign}", f"--out={tmp_path}/r", check=False)
     assert proc.returncode == 2 and not (tmp_path / "r").exists()
 

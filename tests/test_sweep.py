@@ -44,7 +44,8 @@ def metrics(workdir):
 
 def final(workdir):
     with open(os.path.join(workdir, "final.json")) as f:
-        return {k: v for k, v in json.load(f).items() if k != "wall_time"}
+        # (code_starts grows with every resume, by design)
+        return {k: v for k, v in json.load(f).items() if k not in ("wall_time", "code_starts")}
 
 
 def sweep_json(root):
@@ -144,7 +145,7 @@ def test_other_bad_input(tmp_path, monkeypatch):
         (dict(blocks=[(["nav2d"], ["smerl"], [])]), "smerl on nav2d needs R_SAC"),
         (dict(blocks=[(["nav2d"], ["sac"], ["agent.alpha=1"])], fixed={"agent.alpha": "2"}),
          "both fixed"),
-        (dict(blocks=[(["nav2d"], ["sac"], [])], evaluate=["obstacle"]), "valid: wall"),
+        (dict(blocks=[(["nav2d"], ["sac"], [])], evaluate=["obstacle"]), "valid: barrier_plus"),
     ]
     for kwargs, message in cases:
         with pytest.raises(common.UserError) as e:
