@@ -5,7 +5,10 @@
 ``--runs`` takes run directories and/or globs, comma separated. Writes ``report.md`` (robustness
 tables with bootstrap CIs, SMERL's per-latent tables), ``robustness_*.png`` (Figure 5),
 ``latents_*.md`` (Tables 4-9), ``suboptimality_*.png`` (Figure 8), ``sensitivity_*.png``
-(Figures 6-7, when runs vary α or ε) and ``paths_*.png`` (latent paths from recordings).
+(Figures 6-7, when runs vary α or ε) and ``paths_*.png`` (latent paths from recordings); per
+evaluation condition, level-means, ranks and rliable's IQM and probability of improvement in
+``report.md`` and ``aggregate_*.json``. Runs are grouped by task, method and the config values
+that differ between them; only seeds are averaged (``--bootstrap_reps``: rliable's resamples).
 """
 
 from __future__ import annotations
@@ -52,7 +55,9 @@ def check_run_files(workdir: str) -> None:
             raise common.UserError(f"{path} is not an evaluation (a JSON object); {advice}")
 
 
-def make(run_dirs, out: str) -> dict:
+def make(run_dirs, out: str, *, reps: int = 2000) -> dict:
+    if reps < 1:
+        raise common.UserError(f"--bootstrap_reps={reps} is out of range (at least 1)")
     if os.path.exists(out) and not os.path.isdir(out):
         raise common.UserError(f"--out {out} exists and is not a directory")
     records = []
@@ -63,7 +68,10 @@ def make(run_dirs, out: str) -> dict:
     if not any(r["evals"] for r in records):
         raise common.UserError("none of the runs has been evaluated (no eval/*.json); "
                                "run launchers.evaluate first")
-    written = report.make_report(records, out)
+    try:
+        written = report.make_report(records, out, reps=reps)
+    except ValueError as e:  # runs that cannot be aggregated together (same run twice, grids)
+        raise common.UserError(str(e)) from None
     print(f"report: {len(written['png'])} figures, {len(written['md'])} tables in {out}",
           file=sys.stderr)
     return written
@@ -73,13 +81,14 @@ def define_flags() -> None:
     """Command-line flags; defined only when this module is the program (not when imported)."""
     flags.DEFINE_list("runs", None, "run directories or globs (comma separated)")
     flags.DEFINE_string("out", None, "output directory")
+    flags.DEFINE_integer("bootstrap_reps", 2000, "bootstrap resamples of each rliable estimate")
 
 
 def main(argv):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.runs or not FLAGS.out:
         raise common.UserError("--runs and --out are required")
-    make(expand_runs(FLAGS.runs), FLAGS.out)
+    make(expand_runs(FLAGS.runs), FLAGS.out, reps=FLAGS.bootstrap_reps)
 
 
 if __name__ == "__main__":

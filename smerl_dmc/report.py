@@ -1,13 +1,15 @@
 """Tables and figures like the paper's, from run directories' evaluation JSONs.
 
 Inputs are *run records*: ``{"task", "method", "seed", "alpha", "eps_fraction", "label",
-"evals": {condition: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from run
-directories by ``load_run``; a condition is an eval file's stem (``obstacle``, ``force_pulse``,
-``force_sustained``, ``motor``, ``wall``; older runs' ``force``), written ``<perturbation>``
-below and titled by ``condition_label`` (``force (pulse)``). Outputs (PNG + markdown under
-``out``):
+"config", "evals": {condition: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from
+run directories by ``load_run``. Runs are grouped by their identity (``run_groups``): task,
+method and every config value that differs between that method's runs except the seed and
+bookkeeping fields; only seeds are averaged. A condition is an eval file's stem (``obstacle``,
+``force_pulse``, ``force_sustained``, ``motor``, ``wall``; older runs' ``force``), written
+``<perturbation>`` below and titled by ``condition_label`` (``force (pulse)``). Outputs (PNG,
+markdown and JSON under ``out``):
 
-- ``robustness_<task>_<perturbation>.png`` + a markdown table: per method, the reported return
+- ``robustness_<task>_<perturbation>.png`` + a markdown table: per run group, the reported return
   of the selected latent per level, mean over seeds with a ±0.5·std band (numpy ddof=0, as the
   official plotting script) and a bootstrap 95% CI over seeds in the table (Figure 5);
 - ``latents_<task>_<perturbation>_<run>.md``: per-latent selection means per level with the
@@ -18,8 +20,14 @@ below and titled by ``condition_label`` (``force (pulse)``). Outputs (PNG + mark
   with the ε-ball's edge marked (``passing_cost_plot``); elsewhere
   SMERL's reported return against the sub-optimality of the selected latent on the unperturbed
   task, max_z R(z) − R(selected), a proxy for that quantity;
-- ``sensitivity_<task>_<perturbation>_{alpha,eps}.png``: SMERL curves per α (ε fixed) and per ε
-  (α fixed) when the runs vary them (Figures 6-7);
+- ``sensitivity_<task>_<perturbation>[_<method>]_{alpha,eps}.png``: curves per α (the other
+  values fixed) and per ε, for every method whose runs vary them (Figures 6-7; SMERL's files
+  carry no method name);
+- per condition, in ``report.md`` and ``aggregate_<task>_<perturbation>.json``: each run group's
+  level-mean (mean over levels of the reported return, per seed) with a bootstrap CI over seeds,
+  a rank table (groups ranked per level by their mean over seeds) and rliable's IQM and
+  probability of improvement of SMERL over every other method, with stratified bootstrap CIs,
+  on per-level min-max normalised scores (``rliable_statistics``);
 - ``paths_<task>_<run>.png``: each latent's torso/point path from a recording (the README
   picture); for planar tasks one panel per recording, with the perturbation's boxes drawn.
 """
@@ -106,6 +114,7 @@ def load_run(workdir: str) -> dict:
         "alpha": agent.get("alpha"),
         "eps_fraction": agent.get("eps_fraction"),
         "r_sac": agent.get("r_sac"),
+        "config": cfg,
         "label": os.path.basename(os.path.normpath(workdir)),
         "evals": evals,
         "paths": recordings[0]["paths"] if recordings else None,
@@ -187,24 +196,156 @@ def bootstrap_ci(values: Sequence[float], *, n_boot: int = 2000, level: float = 
     return float(lo), float(hi)
 
 
-def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
-    """{method: {"levels", "per_seed" [S, L], "mean", "std", "ci_lo", "ci_hi", "seeds"}}"""
-    by_method: dict[str, list[dict]] = defaultdict(list)
-    for r in runs:
-        if r["task"] == task and perturbation in r["evals"]:
-            by_method[r["method"]].append(r)
+# Config keys that do not make two runs different experiments: the seed (what is averaged), the
+# run's own name fields, where and how fast it ran, how often it logged, and settings used only
+# by the end-of-run summary (final.json) or as evaluation defaults (the condition list, the
+# force alias, worker counts). Keys naming a directory or file are skipped as well.
+IDENTITY_IGNORED = frozenset({
+    "seed", "task", "method", "format", "agent.method", "agent.seed",
+    "agent.num_threads", "agent.device", "checkpoint_every", "log_every",
+    "r_sac_episodes", "final_episodes", "eval.workers", "eval.perturbations",
+    "eval.force_mode",
+})
+# R_SAC and the threshold only act through SMERL's gate; other methods record them unused (SAC
+# seed 0 measures R_SAC and so has none), so they are part of a run's identity only when gated.
+GATE_KEYS = frozenset({"agent.r_sac", "agent.threshold"})
+IDENTITY_SHORT = {"agent.alpha": "α", "agent.eps_fraction": "ε"}
+_PATHLIKE = ("workdir", "root", "dir", "logdir", "path")
+
+
+def _flatten(config: dict, prefix: str = "") -> dict:
     out = {}
-    for method, rs in by_method.items():
+    for k, v in config.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def _identity_fields(run: dict) -> dict:
+    """The run's config, flattened to dotted keys, without the keys that never tell runs apart
+    (``IDENTITY_IGNORED``, path-like keys, and R_SAC/threshold of an ungated method)."""
+    flat = _flatten(run.get("config") or {})
+    gated = flat.get("agent.gate", run["method"] == "smerl")
+    out = {}
+    for k, v in flat.items():
+        last = k.rsplit(".", 1)[-1]
+        if k in IDENTITY_IGNORED or last in _PATHLIKE or last.endswith(("_dir", "_path")):
+            continue
+        if k in GATE_KEYS and not gated:
+            continue
+        out[k] = v
+    return out
+
+
+_ABSENT = object()
+
+
+def _canon(value) -> str:
+    return "<absent>" if value is _ABSENT else json.dumps(value, sort_keys=True)
+
+
+def _identity_key_order(keys: Iterable[str]) -> list[str]:
+    return sorted(keys, key=lambda k: (list(IDENTITY_SHORT).index(k) if k in IDENTITY_SHORT
+                                       else len(IDENTITY_SHORT), k))
+
+
+def format_value(value) -> str:
+    if value is _ABSENT or value is None:
+        return "—"
+    if isinstance(value, bool):
+        return str(value)
+    if isinstance(value, float | int):
+        return f"{value:g}"
+    if isinstance(value, list | tuple):
+        return "+".join(format_value(v) for v in value)
+    return str(value)
+
+
+def _sort_value(value):
+    if isinstance(value, bool) or not isinstance(value, float | int):
+        return (1, 0.0, _canon(value))
+    return (0, float(value), "")
+
+
+def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
+    """Runs grouped by identity: task, method, and the value of every config key that differs
+    between that task's runs of that method (seed and bookkeeping excluded, see
+    ``IDENTITY_IGNORED``). Each group: ``{"id", "task", "method", "identity" {key: value},
+    "label", "runs"}``; ``id`` and ``label`` are the method (``smerl``, ``SMERL``) when the
+    method has one group, else carry the identity (``smerl[agent.alpha=1,agent.eps_fraction=
+    0.2]``, ``SMERL (α=1, ε=0.2)``). Ordered by method, then identity values. Two runs of one
+    group with the same seed raise ValueError (they would be averaged as two seeds)."""
+    by_method: dict[tuple[str, str], list[dict]] = defaultdict(list)
+    for r in runs:
+        if task is None or r["task"] == task:
+            by_method[(r["task"], r["method"])].append(r)
+    groups = []
+    for (t, method), rs in by_method.items():
+        fields = [_identity_fields(r) for r in rs]
+        keys = set().union(*fields)
+        varying = _identity_key_order(
+            k for k in keys if len({_canon(f.get(k, _ABSENT)) for f in fields}) > 1)
+        members: dict[tuple, list[dict]] = defaultdict(list)
+        values: dict[tuple, dict] = {}
+        for r, f in zip(rs, fields, strict=True):
+            ident = {k: f.get(k, _ABSENT) for k in varying}
+            key = tuple(_canon(v) for v in ident.values())
+            members[key].append(r)
+            values[key] = ident
+        for key, group_runs in members.items():
+            ident = values[key]
+            seen: dict[int, str] = {}
+            for r in group_runs:
+                if r["seed"] in seen:
+                    raise ValueError(f"{r['workdir']} and {seen[r['seed']]} are the same run "
+                                     f"(task, method, config and seed {r['seed']})")
+                seen[r["seed"]] = r["workdir"]
+            name = METHOD_LABELS.get(method, method)
+            if len(members) > 1:
+                gid = method + "[" + ",".join(f"{k}={format_value(v)}"
+                                              for k, v in ident.items()) + "]"
+                label = name + " (" + ", ".join(
+                    f"{IDENTITY_SHORT.get(k, k.removeprefix('agent.'))}={format_value(v)}"
+                    for k, v in ident.items()) + ")"
+            else:
+                gid, label = method, name
+            groups.append({"id": gid, "task": t, "method": method,
+                           "identity": {k: (None if v is _ABSENT else v)
+                                        for k, v in ident.items()},
+                           "label": label,
+                           "runs": sorted(group_runs, key=lambda r: r["seed"])})
+    return sorted(groups, key=lambda g: (g["task"], _method_rank(g["method"]), g["method"],
+                                         [_sort_value(v) for v in g["identity"].values()]))
+
+
+def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
+    """{group id: {"label", "method", "identity", "levels", "per_seed" [S, L], "mean", "std",
+    "ci_lo", "ci_hi", "seeds", "workdirs"}}: per run group (``run_groups``) holding an
+    evaluation of ``perturbation``, its seeds' reported returns and their statistics (only
+    seeds are averaged), in the groups' order."""
+    runs = list(runs)
+    out = {}
+    for g in run_groups(runs, task):
+        rs = [r for r in g["runs"] if perturbation in r["evals"]]
+        if not rs:
+            continue
         levels = rs[0]["evals"][perturbation]["levels"]
         for r in rs:
             if r["evals"][perturbation]["levels"] != levels:
                 raise ValueError(f"{r['workdir']}: level grid differs from {rs[0]['workdir']}")
-        per_seed = np.array([r["evals"][perturbation]["reported_return"] for r in rs])
+        per_seed = np.array([r["evals"][perturbation]["reported_return"] for r in rs], float)
         cis = [bootstrap_ci(per_seed[:, j]) for j in range(per_seed.shape[1])]
-        out[method] = {
+        out[g["id"]] = {
+            "label": g["label"],
+            "method": g["method"],
+            "identity": g["identity"],
             "levels": levels,
             "per_seed": per_seed,
             "seeds": [r["seed"] for r in rs],
+            "workdirs": [r["workdir"] for r in rs],
             "mean": per_seed.mean(axis=0),
             "std": per_seed.std(axis=0),  # ddof=0 like the official plots
             "ci_lo": np.array([c[0] for c in cis]),
@@ -213,9 +354,171 @@ def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
     return out
 
 
-def _method_order(methods: Iterable[str]) -> list[str]:
-    known = list(METHOD_LABELS)
-    return sorted(methods, key=lambda m: (known.index(m) if m in known else len(known), m))
+def _common_levels(agg: dict, what: str) -> list:
+    levels = None
+    for gid, a in agg.items():
+        if levels is None:
+            levels, first = a["levels"], gid
+        elif a["levels"] != levels:
+            raise ValueError(f"{what}: {a['label']} was evaluated on another level grid than "
+                             f"{agg[first]['label']}")
+    return levels
+
+
+def level_means(agg: dict) -> dict:
+    """{group id: {"per_seed" [S], "mean", "ci_lo", "ci_hi"}}: per seed, the mean over the
+    condition's levels of the reported return; over seeds, their mean and a percentile
+    bootstrap 95% CI (``bootstrap_ci``)."""
+    out = {}
+    for gid, a in agg.items():
+        per_seed = a["per_seed"].mean(axis=1)
+        lo, hi = bootstrap_ci(per_seed)
+        out[gid] = {"per_seed": per_seed, "mean": float(per_seed.mean()), "ci_lo": lo,
+                    "ci_hi": hi}
+    return out
+
+
+def rank_table(agg: dict) -> dict:
+    """Groups ranked per level by their mean over seeds (1 = highest return; ties share the
+    mean of their ranks): ``{"groups" [G], "levels" [L], "ranks" [L, G], "mean_rank" [G]}``."""
+    from scipy.stats import rankdata
+
+    gids = list(agg)
+    levels = _common_levels(agg, "rank table")
+    means = np.array([agg[g]["mean"] for g in gids])  # [G, L]
+    ranks = np.array([rankdata(-means[:, j], method="average") for j in range(len(levels))])
+    return {"groups": gids, "levels": levels, "ranks": ranks, "mean_rank": ranks.mean(axis=0)}
+
+
+def normalised_scores(agg: dict) -> dict[str, np.ndarray]:
+    """rliable's score matrices: per group, runs (seeds) × levels of the reported return,
+    min-max normalised per level over every run of every group at that level (0 = the worst
+    run at that level, 1 = the best); a level where every run scored the same is 0.5."""
+    _common_levels(agg, "score matrix")
+    pooled = np.concatenate([a["per_seed"] for a in agg.values()], axis=0)  # [N, L]
+    lo, hi = pooled.min(axis=0), pooled.max(axis=0)
+    span = hi - lo
+    out = {}
+    for gid, a in agg.items():
+        x = a["per_seed"]
+        out[gid] = np.where(span > 0, (x - lo) / np.where(span > 0, span, 1.0), 0.5)
+    return out
+
+
+def rliable_statistics(agg: dict, *, reps: int = 2000, seed: int = 0) -> dict:
+    """Aggregate statistics by rliable (Agarwal et al. 2021) on ``normalised_scores``:
+    per group the IQM (``metrics.aggregate_iqm``) and, for every SMERL group against every group
+    of another method, the probability of improvement (``metrics.probability_of_improvement``),
+    each with a stratified bootstrap 95% CI (``library.get_interval_estimates``, percentile,
+    ``reps`` resamples of the runs within each level). rliable draws its resamples from numpy's
+    global generator: it is seeded with ``seed`` before each estimate and restored after, so
+    every number is reproducible and independent of the others.
+    Returns ``{"iqm": {gid: (point, lo, hi)}, "poi": {(smerl gid, other gid): (point, lo, hi)},
+    "scores": {gid: [S, L]}, "reps": reps}``."""
+    from absl import logging as absl_logging
+    from rliable import library as rly
+    from rliable import metrics
+
+    scores = normalised_scores(agg)
+
+    def estimate(data, func):
+        state, verbosity = np.random.get_state(), absl_logging.get_verbosity()
+        np.random.seed(seed)
+        absl_logging.set_verbosity(absl_logging.WARNING)  # rliable logs a line per estimate
+        try:
+            point, interval = rly.get_interval_estimates({"x": data}, func, reps=reps)
+        finally:
+            np.random.set_state(state)
+            absl_logging.set_verbosity(verbosity)
+        return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
+
+    iqm = {gid: estimate(x, lambda s: np.array([metrics.aggregate_iqm(s)]))
+           for gid, x in scores.items()}
+    poi = {}
+    for x in agg:
+        if agg[x]["method"] != "smerl":
+            continue
+        for y in agg:
+            if agg[y]["method"] != "smerl":
+                poi[(x, y)] = estimate([scores[x], scores[y]], lambda a, b: np.array(
+                    [metrics.probability_of_improvement(a, b)]))
+    return {"iqm": iqm, "poi": poi, "scores": scores, "reps": reps}
+
+
+def aggregate_tables(agg: dict, task: str, perturbation: str, stats: dict | None) -> str:
+    """Markdown: level-means with CIs and mean ranks, the per-level rank table, rliable's IQM
+    and probability of improvement (``stats`` from ``rliable_statistics``; None leaves them out)."""
+    gids = list(agg)
+    lm, rt = level_means(agg), rank_table(agg)
+    title = f"{task} + {condition_label(perturbation)}"
+    lines = [f"### {title}: level-mean and ranks", "",
+             "level-mean: per seed, the mean over the levels of the reported return; mean over "
+             "seeds [bootstrap 95% CI over seeds]. rank: per level, groups ranked by their mean "
+             "over seeds (1 = best; ties share their mean rank)", "",
+             "| method | seeds | level-mean [95% CI] | mean rank |", "|---|---|---|---|"]
+    for k, g in enumerate(gids):
+        m = lm[g]
+        lines.append(f"| {agg[g]['label']} | {len(agg[g]['seeds'])} | {m['mean']:.1f} "
+                     f"[{m['ci_lo']:.1f}, {m['ci_hi']:.1f}] | {rt['mean_rank'][k]:.2f} |")
+    lines += ["", "| level | " + " | ".join(agg[g]["label"] for g in gids) + " |",
+              "|---|" + "---|" * len(gids)]
+    for j, lv in enumerate(rt["levels"]):
+        lines.append(f"| {lv:g} | " + " | ".join(f"{x:g}" for x in rt["ranks"][j]) + " |")
+    lines.append("| mean rank | " + " | ".join(f"{x:.2f}" for x in rt["mean_rank"]) + " |")
+    if stats is not None:
+        n_levels = len(rt["levels"])
+        lines += ["", f"### {title}: aggregate statistics (rliable)", "",
+                  "scores: runs × levels of the reported return, min-max normalised per level "
+                  "over every run of every method (0 = worst run, 1 = best); IQM and probability "
+                  f"of improvement with stratified bootstrap 95% CIs ({stats['reps']} resamples "
+                  "of the runs within each level)", "",
+                  "| method | runs × levels | IQM [95% CI] |", "|---|---|---|"]
+        for g in gids:
+            p, lo, hi = stats["iqm"][g]
+            lines.append(f"| {agg[g]['label']} | {len(agg[g]['seeds'])} × {n_levels} | "
+                         f"{p:.3f} [{lo:.3f}, {hi:.3f}] |")
+        if stats["poi"]:
+            lines += ["", "| P(X > Y) | X | Y | [95% CI] |", "|---|---|---|---|"]
+            for (x, y), (p, lo, hi) in stats["poi"].items():
+                lines.append(f"| {p:.3f} | {agg[x]['label']} | {agg[y]['label']} | "
+                             f"[{lo:.3f}, {hi:.3f}] |")
+    return "\n".join(lines) + "\n"
+
+
+def aggregate_json(agg: dict, stats: dict | None) -> dict:
+    """The numbers of ``aggregate_tables`` as JSON (what ``aggregate_<task>_<cond>.json`` holds)."""
+    lm, rt = level_means(agg), rank_table(agg)
+    groups = []
+    for k, g in enumerate(agg):
+        a = agg[g]
+        entry = {"id": g, "label": a["label"], "method": a["method"], "identity": a["identity"],
+                 "seeds": a["seeds"], "workdirs": a["workdirs"],
+                 "reported_return": a["per_seed"].tolist(), "mean": a["mean"].tolist(),
+                 "level_mean": {"per_seed": lm[g]["per_seed"].tolist(), "mean": lm[g]["mean"],
+                                "ci95": [lm[g]["ci_lo"], lm[g]["ci_hi"]]},
+                 "ranks": rt["ranks"][:, k].tolist(), "mean_rank": float(rt["mean_rank"][k])}
+        if stats is not None:
+            p, lo, hi = stats["iqm"][g]
+            entry["normalised_scores"] = stats["scores"][g].tolist()
+            entry["iqm"] = {"point": p, "ci95": [lo, hi]}
+        groups.append(entry)
+    out = {"levels": rt["levels"], "groups": groups}
+    if stats is not None:
+        out["rliable"] = {"reps": stats["reps"], "normalisation": "min-max per level over "
+                          "every run of every group", "probability_of_improvement": [
+                              {"x": x, "y": y, "point": p, "ci95": [lo, hi]}
+                              for (x, y), (p, lo, hi) in stats["poi"].items()]}
+    return out
+
+
+def _style(agg: dict, gid: str) -> dict:
+    """The method's marker; its colour and width only when it is the method's one group."""
+    method = agg[gid]["method"]
+    style = dict(METHOD_STYLE.get(method, {}))
+    if sum(a["method"] == method for a in agg.values()) > 1:
+        style.pop("color", None)
+        style.pop("linewidth", None)
+    return style
 
 
 def epsilon(runs: Iterable[dict], task: str) -> tuple[float, float] | None:
@@ -242,12 +545,12 @@ def passing_costs(runs: Iterable[dict], task: str, perturbation: str) -> np.ndar
 
 
 def robustness_table(agg: dict, task: str, perturbation: str, costs=None, eps=None) -> str:
-    methods = _method_order(agg)
+    methods = list(agg)
     levels = agg[methods[0]]["levels"]
     extra = costs is not None
     cost_head = (" passing cost" + (" (ε)" if eps else "") + " |") if extra else ""
     head = "| level |" + cost_head + " " + " | ".join(
-        f"{METHOD_LABELS.get(m, m)} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
+        f"{agg[m]['label']} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
     lines = [f"### {task} + {condition_label(perturbation)}: reported return of the selected "
              "latent",
              "", "mean over seeds [bootstrap 95% CI]"
@@ -276,11 +579,11 @@ def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path:
     unit = eps[0] if eps else 1.0
     x = np.asarray(costs) / unit
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for m in _method_order(agg):
+    for m in agg:
         a = agg[m]
-        ax.plot(x, a["mean"], label=METHOD_LABELS.get(m, m), **METHOD_STYLE.get(m, {}))
+        (line,) = ax.plot(x, a["mean"], label=a["label"], **_style(agg, m))
         ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.2,
-                        color=METHOD_STYLE.get(m, {}).get("color"))
+                        color=line.get_color())
     if eps:
         ax.axvline(1.0, color="gray", linestyle="--", label="cost = ε (ε-ball edge)")
     ax.set_xlabel("exact cost of passing, R_M(π*_M) − R_M(π*_M′)"
@@ -301,12 +604,12 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in _method_order(agg):
+    for m in agg:
         a = agg[m]
         x = np.asarray(a["levels"])
-        ax.plot(x, a["mean"], label=METHOD_LABELS.get(m, m), **METHOD_STYLE.get(m, {}))
+        (line,) = ax.plot(x, a["mean"], label=a["label"], **_style(agg, m))
         ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.3,
-                        color=METHOD_STYLE.get(m, {}).get("color"))
+                        color=line.get_color())
     ax.set_xlabel(condition_xlabel(perturbation))
     ax.set_ylabel("episode return (selected latent)")
     ax.set_title(f"{task} + {condition_label(perturbation)}")
@@ -372,39 +675,56 @@ def suboptimality_plot(runs, task, perturbation, path) -> str | None:
     return path
 
 
+SENSITIVITY_KEYS = (("agent.alpha", "alpha", "α"), ("agent.eps_fraction", "eps", "ε"))
+
+
 def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
-    """SMERL curves grouped by α (for fixed ε) and by ε (for fixed α) where the runs vary them."""
+    """Figures 6-7: for every method whose run groups vary α (``agent.alpha``) or ε
+    (``agent.eps_fraction``), one figure per swept key, with one panel per combination of the
+    group's other varying values that holds at least two values of the key, a curve per value
+    (mean over its seeds, ±0.5 std band). Files
+    ``sensitivity_<task>_<perturbation>_{alpha,eps}.png`` for SMERL,
+    ``sensitivity_<task>_<perturbation>_<method>_{alpha,eps}.png`` otherwise."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    smerl = [r for r in runs if r["task"] == task and r["method"] == "smerl"
-             and perturbation in r["evals"]]
+    agg = aggregate(runs, task, perturbation)
     written = []
-    for vary, fixed in (("alpha", "eps_fraction"), ("eps_fraction", "alpha")):
-        groups: dict[float, dict[float, list[dict]]] = defaultdict(lambda: defaultdict(list))
-        for r in smerl:
-            groups[r[fixed]][r[vary]].append(r)
-        for fixed_value, by_value in groups.items():
-            if len(by_value) < 2:
+    for method in dict.fromkeys(a["method"] for a in agg.values()):
+        mine = {g: a for g, a in agg.items() if a["method"] == method}
+        for key, tag, name in SENSITIVITY_KEYS:
+            panels: dict[tuple, list[str]] = defaultdict(list)
+            for g, a in mine.items():
+                if key in a["identity"]:
+                    rest = tuple((k, _canon(v)) for k, v in a["identity"].items() if k != key)
+                    panels[rest].append(g)
+            panels = {k: v for k, v in panels.items() if len(v) >= 2}
+            if not panels:
                 continue
-            fig, ax = plt.subplots(figsize=(6, 4))
-            for value in sorted(by_value):
-                rs = by_value[value]
-                x = rs[0]["evals"][perturbation]["levels"]
-                y = np.mean([r["evals"][perturbation]["reported_return"] for r in rs], axis=0)
-                name = "α" if vary == "alpha" else "ε"
-                ax.plot(x, y, marker="o", label=f"{name}={value:g} (n={len(rs)})")
-            fixed_name = "ε" if vary == "alpha" else "α"
-            ax.set_title(f"SMERL {task} + {condition_label(perturbation)}, "
-                         f"{fixed_name}={fixed_value:g}")
-            ax.set_xlabel(condition_xlabel(perturbation))
-            ax.set_ylabel("episode return (selected latent)")
-            ax.legend(fontsize=8)
+            fig, axes = plt.subplots(1, len(panels), figsize=(6 * len(panels), 4), squeeze=False)
+            for ax, gids in zip(axes[0], panels.values(), strict=True):
+                for g in sorted(gids, key=lambda g: _sort_value(mine[g]["identity"][key])):
+                    a = mine[g]
+                    x = np.asarray(a["levels"])
+                    (line,) = ax.plot(x, a["mean"], marker="o", label=(
+                        f"{name}={format_value(a['identity'][key])} (n={len(a['seeds'])})"))
+                    ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"],
+                                    alpha=0.2, color=line.get_color())
+                fixed = ", ".join(
+                    f"{IDENTITY_SHORT.get(k, k.removeprefix('agent.'))}={format_value(v)}"
+                    for k, v in mine[gids[0]]["identity"].items() if k != key)
+                ax.set_title(f"{METHOD_LABELS.get(method, method)} {task} + "
+                             f"{condition_label(perturbation)}" + (f", {fixed}" if fixed else ""),
+                             fontsize=9)
+                ax.set_xlabel(condition_xlabel(perturbation))
+                ax.set_ylabel("episode return (selected latent)")
+                ax.legend(fontsize=8)
             fig.tight_layout()
-            tag = "alpha" if vary == "alpha" else "eps"
-            path = os.path.join(out, f"sensitivity_{task}_{perturbation}_{tag}.png")
+            stem = f"sensitivity_{task}_{perturbation}" + ("" if method == "smerl"
+                                                           else f"_{method}")
+            path = os.path.join(out, f"{stem}_{tag}.png")
             fig.savefig(path, dpi=120)
             plt.close(fig)
             written.append(path)
@@ -464,16 +784,25 @@ def paths_plot(run: dict, path: str) -> str | None:
     return path
 
 
-def make_report(runs: list[dict], out: str) -> dict[str, list[str]]:
-    """Writes every table and figure the runs support; returns {"png": [...], "md": [...]}."""
+def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, list[str]]:
+    """Writes every table and figure the runs support; returns {"png": [...], "md": [...],
+    "json": [...]}. ``reps``: rliable's bootstrap resamples per estimate."""
     os.makedirs(out, exist_ok=True)
-    written: dict[str, list[str]] = {"png": [], "md": []}
+    written: dict[str, list[str]] = {"png": [], "md": [], "json": []}
     tasks_perts = sorted({(r["task"], p) for r in runs for p in r["evals"]})
     md = ["# SMERL report", ""]
     for task, pert in tasks_perts:
         agg = aggregate(runs, task, pert)
-        costs, eps = passing_costs(runs, task, pert), epsilon(runs, task)
+        _common_levels(agg, f"{task} + {condition_label(pert)}")
+        costs = passing_costs(runs, task, pert)
+        eps = epsilon(runs, task) if costs is not None else None
         md.append(robustness_table(agg, task, pert, costs, eps))
+        stats = rliable_statistics(agg, reps=reps)
+        md.append(aggregate_tables(agg, task, pert, stats))
+        p = os.path.join(out, f"aggregate_{task}_{pert}.json")
+        with open(p, "w") as f:
+            json.dump(aggregate_json(agg, stats), f, indent=1)
+        written["json"].append(p)
         written["png"].append(robustness_plot(agg, task, pert,
                                               os.path.join(out, f"robustness_{task}_{pert}.png")))
         sub_path = os.path.join(out, f"suboptimality_{task}_{pert}.png")
@@ -491,8 +820,11 @@ def make_report(runs: list[dict], out: str) -> dict[str, list[str]]:
                 with open(p, "w") as f:
                     f.write(table)
                 written["md"].append(p)
-                if r["method"] == "smerl":
-                    md.append(table)
+        # Tables 4-5 in the summary: each SMERL group's lowest seed (seed 0 where it ran)
+        for a in agg.values():
+            if a["method"] == "smerl":
+                first = a["workdirs"][int(np.argmin(a["seeds"]))]
+                md.append(latent_table(next(r for r in runs if r["workdir"] == first), pert))
     if any(r.get("final") for r in runs):
         md.append(run_summary_table(runs))
     for r in runs:

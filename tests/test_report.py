@@ -2,7 +2,6 @@
 
 import json
 import os
-import re
 
 import numpy as np
 import pytest
@@ -13,12 +12,12 @@ LEVELS = [0.0, 0.1, 0.2]
 
 
 def write_run(root, name, *, task, method, seed, reported, select_means, alpha=10.0, eps=0.1,
-              perturbation="obstacle", paths=None):
+              perturbation="obstacle", paths=None, agent=None, config=None):
     wd = os.path.join(root, name)
     os.makedirs(os.path.join(wd, "eval"))
     with open(os.path.join(wd, "config.json"), "w") as f:
-        json.dump({"task": task, "method": method, "seed": seed,
-                   "agent": {"alpha": alpha, "eps_fraction": eps}}, f)
+        json.dump({"task": task, "method": method, "seed": seed, **(config or {}),
+                   "agent": {"alpha": alpha, "eps_fraction": eps, **(agent or {})}}, f)
     per_level = []
     for lv, rep, means in zip(LEVELS, reported, select_means, strict=True):
         per_level.append({"level": lv, "latents": list(range(len(means))),
@@ -49,7 +48,7 @@ def runs(tmp_path):
             dirs.append(write_run(tmp_path / "runs", f"nav2d-{method}-s{seed}", task="nav2d",
                                   method=method, seed=seed, reported=rep, select_means=means,
                                   paths=paths, perturbation="wall"))
-    for alpha in (0.5, 10.0):
+    for alpha in (0.5, 1.0):  # sweep points beside the three seeds of alpha = 10
         dirs.append(write_run(tmp_path / "runs", f"nav2d-smerl-a{alpha}", task="nav2d",
                               method="smerl", seed=0, reported=[1.0, 2.0, 3.0],
                               select_means=[[0.0] * 5] * 3, alpha=alpha, perturbation="wall"))
@@ -58,7 +57,7 @@ def runs(tmp_path):
 
 def test_tables_equal_input_means_and_figures_exist(runs, tmp_path):
     out = tmp_path / "report"
-    written = report.make_report(runs, str(out))
+    written = report.make_report(runs, str(out), reps=50)
     for p in written["png"]:
         assert os.path.getsize(p) > 1000, p
     names = {os.path.basename(p) for p in written["png"]}
@@ -66,16 +65,24 @@ def test_tables_equal_input_means_and_figures_exist(runs, tmp_path):
             "sensitivity_nav2d_wall_alpha.png", "paths_nav2d_nav2d-smerl-s0.png",
             "paths_nav2d_nav2d-sac-s0.png"} <= names
     text = open(out / "report.md").read()
-    rows = [line for line in text.splitlines() if re.match(r"\| [0-9.]+ \|", line)]
+    lines = text.splitlines()
+    head = next(line for line in lines if line.startswith("| level |"))
+    columns = [c.strip() for c in head.strip("|").split("|")]
+    assert columns == ["level", "SAC (1 Policy) (n=3)", "SMERL (α=0.5) (n=1)",
+                       "SMERL (α=1) (n=1)", "SMERL (α=10) (n=3)"]
+    rows = lines[lines.index(head) + 2:lines.index(head) + 5]
     agg = report.aggregate(runs, "nav2d", "wall")
     sac = np.array([r["evals"]["wall"]["reported_return"] for r in runs if r["method"] == "sac"])
+    smerl = np.array([r["evals"]["wall"]["reported_return"] for r in runs
+                      if r["method"] == "smerl" and r["alpha"] == 10.0])
+    assert len(smerl) == 3
     np.testing.assert_allclose(agg["sac"]["mean"], sac.mean(0))
-    for j, line in enumerate(rows[:3]):
+    np.testing.assert_allclose(agg["smerl[agent.alpha=10]"]["mean"], smerl.mean(0))
+    for j, line in enumerate(rows):
         cells = [c.strip() for c in line.strip("|").split("|")]
         assert float(cells[1].split()[0]) == pytest.approx(sac[:, j].mean(), abs=0.05)
-        smerl = np.array([r["evals"]["wall"]["reported_return"][j] for r in runs
-                          if r["method"] == "smerl"])
-        assert float(cells[2].split()[0]) == pytest.approx(smerl.mean(), abs=0.05)
+        assert float(cells[2].split()[0]) == pytest.approx([1.0, 2.0, 3.0][j], abs=0.05)
+        assert float(cells[4].split()[0]) == pytest.approx(smerl[:, j].mean(), abs=0.05)
 
 
 def test_latent_table_marks_selected_latent(runs):
@@ -127,7 +134,7 @@ def test_force_conditions_and_old_force_files_are_labelled_and_loaded(tmp_path):
     assert report.condition_xlabel("wall") == report.PERTURBATION_XLABEL["wall"]
     assert report.condition_xlabel("unknown_thing") == "unknown_thing"
     out = tmp_path / "report"
-    written = report.make_report(runs, str(out))
+    written = report.make_report(runs, str(out), reps=50)
     names = {os.path.basename(p) for p in written["png"]}
     assert {f"robustness_cheetah_goal_{c}.png"
             for c in ("force_pulse", "force_sustained", "force")} <= names
@@ -135,6 +142,12 @@ def test_force_conditions_and_old_force_files_are_labelled_and_loaded(tmp_path):
     assert "### cheetah_goal + force (pulse): reported return" in text
     assert "### cheetah_goal + force (sustained): reported return" in text
     assert "### cheetah_goal + force: reported return" in text
+    # Tables 4-5 for every condition, both force modes included: SMERL seed 0's latents
+    for c in ("force_pulse", "force_sustained"):
+        assert str(out / f"latents_cheetah_goal_{c}_cheetah-smerl-s0.md") in written["md"]
+        assert (f"### cheetah-smerl-s0: per-latent return, cheetah_goal + "
+                f"{report.condition_label(c)}") in text
+    assert "### cheetah-smerl-s1: per-latent return, cheetah_goal + force\n" in text
     # each condition aggregates its own files: sustained's numbers are not pulse's
     assert report.aggregate(runs, "cheetah_goal", "force_sustained")["smerl"]["mean"].tolist() \
         == [-1.0, -2.0, -3.0]
@@ -169,7 +182,7 @@ def test_exact_passing_costs_become_the_figure8_axis_in_units_of_epsilon(tmp_pat
                                     (eps, threshold))
     rows = [line for line in table.splitlines() if line.startswith("| 0")]
     assert [row.split("|")[2].strip() for row in rows] == ["0.25", "1.25", "2.50"]
-    written = report.make_report(runs, str(tmp_path / "out"))
+    written = report.make_report(runs, str(tmp_path / "out"), reps=50)
     assert str(tmp_path / "out" / "suboptimality_nav2d_barrier_plus.png") in written["png"]
     # SMERL runs that disagree on R_SAC cannot share one ε
     runs[2]["r_sac"] = -9.0
@@ -207,3 +220,167 @@ def test_training_summary_counts_gate_openings_of_the_last_steps(tmp_path):
     assert s["since_env_steps"] == 800
     assert s["latents"][0] == {"episodes": 1, "mean_return": -8.0, "gate_open_fraction": 1.0}
     assert s["latents"][1] == {"episodes": 1, "mean_return": -9.0, "gate_open_fraction": 0.0}
+
+
+def _records(tmp_path, specs, perturbation="obstacle", task="cheetah_goal"):
+    """Runs from (name, method, seed, reported, agent overrides[, top-level config])."""
+    dirs = []
+    for name, method, seed, reported, agent, *config in specs:
+        k = 1 if method == "sac" else 5
+        dirs.append(write_run(tmp_path / "runs", name, task=task, method=method, seed=seed,
+                              reported=reported, select_means=[[float(z) for z in range(k)]] * 3,
+                              perturbation=perturbation, agent=agent,
+                              config=config[0] if config else None))
+    return [report.load_run(d) for d in dirs]
+
+
+def test_grouping_keeps_sweep_points_apart_and_averages_only_seeds(tmp_path):
+    gated = {"gate": True, "r_sac": -100.0}
+    specs = [  # SMERL: three seeds at (α=1, ε=0.1) and one seed at each other point
+        ("smerl-a1-e0.1-s0", "smerl", 0, [1.0, 2.0, 3.0], {"alpha": 1.0, **gated}),
+        ("smerl-a1-e0.1-s1", "smerl", 1, [3.0, 4.0, 5.0], {"alpha": 1.0, **gated}),
+        ("smerl-a1-e0.1-s2", "smerl", 2, [5.0, 6.0, 7.0], {"alpha": 1.0, **gated}),
+        ("smerl-a0.1-e0.1-s0", "smerl", 0, [100.0] * 3, {"alpha": 0.1, **gated}),
+        ("smerl-a1-e0.2-s0", "smerl", 0, [-100.0] * 3, {"alpha": 1.0, "eps_fraction": 0.2,
+                                                         **gated}),
+        # SAC: seed 0 measured R_SAC (none recorded), seeds 1-2 record it unused; threads,
+        # device and evaluation workers differ: one experiment, three seeds
+        ("sac-s0", "sac", 0, [0.0, 0.0, 0.0], {"gate": False, "r_sac": None, "num_threads": 1}),
+        ("sac-s1", "sac", 1, [3.0, 3.0, 3.0], {"gate": False, "r_sac": -100.0,
+                                               "num_threads": 2, "device": "cuda"},
+         {"eval": {"workers": 4}, "log_every": 7}),
+        ("sac-s2", "sac", 2, [6.0, 6.0, 6.0], {"gate": False, "r_sac": -100.0}),
+        # SAC+DIAYN: the hidden sizes differ, so two groups
+        ("sd-s0", "sac_diayn", 0, [1.0] * 3, {"alpha": 0.5, "hidden_sizes": [32, 32]}),
+        ("sd-big-s0", "sac_diayn", 0, [2.0] * 3, {"alpha": 0.5, "hidden_sizes": [64, 64]}),
+    ]
+    runs = _records(tmp_path, specs)
+    groups = report.run_groups(runs, "cheetah_goal")
+    assert [(g["id"], g["label"], [r["seed"] for r in g["runs"]]) for g in groups] == [
+        ("sac", "SAC (1 Policy)", [0, 1, 2]),
+        ("sac_diayn[agent.hidden_sizes=32+32]", "SAC+DIAYN (hidden_sizes=32+32)", [0]),
+        ("sac_diayn[agent.hidden_sizes=64+64]", "SAC+DIAYN (hidden_sizes=64+64)", [0]),
+        ("smerl[agent.alpha=0.1,agent.eps_fraction=0.1]", "SMERL (α=0.1, ε=0.1)", [0]),
+        ("smerl[agent.alpha=1,agent.eps_fraction=0.1]", "SMERL (α=1, ε=0.1)", [0, 1, 2]),
+        ("smerl[agent.alpha=1,agent.eps_fraction=0.2]", "SMERL (α=1, ε=0.2)", [0]),
+    ]
+    assert groups[4]["identity"] == {"agent.alpha": 1.0, "agent.eps_fraction": 0.1}
+    agg = report.aggregate(runs, "cheetah_goal", "obstacle")
+    main = agg["smerl[agent.alpha=1,agent.eps_fraction=0.1]"]
+    np.testing.assert_allclose(main["mean"], [3.0, 4.0, 5.0])  # its three seeds only
+    assert main["seeds"] == [0, 1, 2] and main["per_seed"].shape == (3, 3)
+    assert np.all(main["ci_hi"] <= 7.0) and np.all(main["ci_lo"] >= 1.0)  # no sweep point inside
+    np.testing.assert_allclose(agg["sac"]["mean"], [3.0, 3.0, 3.0])
+    # one group per method: plain labels
+    alone = report.run_groups(runs[:3] + runs[5:8], "cheetah_goal")
+    assert [(g["id"], g["label"]) for g in alone] == [("sac", "SAC (1 Policy)"),
+                                                      ("smerl", "SMERL")]
+    # a run twice (same identity and seed) is refused, never averaged as two seeds
+    dup = _records(tmp_path / "dup", [specs[0], ("copy", *specs[0][1:])])
+    with pytest.raises(ValueError, match="are the same run"):
+        report.run_groups(dup)
+
+
+def test_rank_table_and_level_means(tmp_path):
+    runs = _records(tmp_path, [
+        ("smerl-s0", "smerl", 0, [3.0, 2.0, 1.0], {}),
+        ("smerl-s1", "smerl", 1, [5.0, 4.0, 1.0], {}),
+        ("sac_k-s0", "sac_k", 0, [1.0, 2.0, 3.0], {}),
+        ("sac_k-s1", "sac_k", 1, [1.0, 2.0, 5.0], {}),
+        ("sac-s0", "sac", 0, [2.0, 2.0, 2.0], {}), ("sac-s1", "sac", 1, [2.0, 2.0, 2.0], {})])
+    agg = report.aggregate(runs, "cheetah_goal", "obstacle")
+    assert list(agg) == ["sac", "sac_k", "smerl"]
+    # means over seeds: sac [2, 2, 2], sac_k [1, 2, 4], smerl [4, 3, 1]
+    rt = report.rank_table(agg)
+    np.testing.assert_array_equal(rt["ranks"], [[2, 3, 1], [2.5, 2.5, 1], [2, 1, 3]])
+    np.testing.assert_allclose(rt["mean_rank"], [6.5 / 3, 6.5 / 3, 5 / 3])
+    lm = report.level_means(agg)
+    np.testing.assert_allclose(lm["smerl"]["per_seed"], [2.0, 10 / 3])
+    assert lm["smerl"]["mean"] == pytest.approx(8 / 3)
+    assert lm["smerl"]["ci_lo"] >= 2.0 and lm["smerl"]["ci_hi"] <= 10 / 3
+    assert lm["sac"]["ci_lo"] == lm["sac"]["ci_hi"] == 2.0
+    table = report.aggregate_tables(agg, "cheetah_goal", "obstacle", None)
+    assert "| SMERL | 2 | 2.7 [" in table and "| 0.1 | 2.5 | 2.5 | 1 |" in table
+    assert "| mean rank | 2.17 | 2.17 | 1.67 |" in table
+
+
+def test_iqm_and_probability_of_improvement_are_rliables(tmp_path):
+    from rliable import library as rly
+    from rliable import metrics
+
+    smerl = [[10.0, 20.0, 30.0], [11.0, 21.0, 31.0], [12.0, 22.0, 32.0]]
+    sac = [[0.0, 0.0, 0.0], [1.0, 1.0, 1.0], [2.0, 2.0, 2.0]]
+    sac_k = [[11.0, 0.0, 0.0], [9.0, 25.0, 1.0], [0.0, 0.0, 40.0]]
+    specs = [(f"{m}-s{s}", m, s, rows[s], {}) for m, rows in
+             (("smerl", smerl), ("sac", sac), ("sac_k", sac_k)) for s in range(3)]
+    agg = report.aggregate(_records(tmp_path, specs), "cheetah_goal", "obstacle")
+    scores = report.normalised_scores(agg)
+    # min-max per level over all nine runs: level minima 0, 0, 0; maxima 12, 25, 40
+    span = np.array([12.0, 25.0, 40.0])
+    np.testing.assert_allclose(scores["smerl"], np.array(smerl) / span)
+    np.testing.assert_allclose(scores["sac"], np.array(sac) / span)
+    stats = report.rliable_statistics(agg, reps=300, seed=3)
+    assert set(stats["poi"]) == {("smerl", "sac"), ("smerl", "sac_k")}
+    # SMERL beats every SAC run at every level: P = 1, and so in every resample
+    assert stats["poi"][("smerl", "sac")] == (1.0, 1.0, 1.0)
+    # IQM by hand: the middle five of SMERL's nine normalised scores (scipy trims 2 per end)
+    assert stats["iqm"]["smerl"][0] == pytest.approx(np.sort(scores["smerl"].ravel())[2:7].mean())
+    for gid, x in scores.items():  # every number is rliable's own, with the same resamples
+        np.random.seed(3)
+        point, ci = rly.get_interval_estimates(
+            {gid: x}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=300)
+        assert stats["iqm"][gid] == pytest.approx((point[gid][0], ci[gid][0, 0], ci[gid][1, 0]))
+    np.random.seed(3)
+    point, ci = rly.get_interval_estimates(
+        {"p": [scores["smerl"], scores["sac_k"]]},
+        lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=300)
+    assert stats["poi"][("smerl", "sac_k")] == pytest.approx(
+        (point["p"][0], ci["p"][0, 0], ci["p"][1, 0]))
+    # by hand, pairs of runs per level: level 0, SMERL's 10 loses to sac_k's 11 and its 11
+    # ties it (counted ½), the other 7 pairs win: 7.5/9; levels 1 and 2, every SMERL run loses
+    # only to sac_k's 25 (40): 6/9 each
+    assert point["p"][0] == pytest.approx((7.5 / 9 + 6 / 9 + 6 / 9) / 3)
+    # reproducible, and numpy's global generator is left as it was
+    state = np.random.get_state()[1].copy()
+    assert report.rliable_statistics(agg, reps=300, seed=3)["iqm"] == stats["iqm"]
+    np.testing.assert_array_equal(np.random.get_state()[1], state)
+    # a level where every run scored the same carries 0.5 for all
+    flat = report.aggregate(_records(tmp_path / "flat", [
+        ("smerl-s0", "smerl", 0, [1.0, 1.0, 1.0], {}), ("sac-s0", "sac", 0, [1.0, 0.0, 2.0], {})]),
+        "cheetah_goal", "obstacle")
+    np.testing.assert_allclose(report.normalised_scores(flat)["smerl"], [[0.5, 1.0, 0.0]])
+    # the report carries the same numbers
+    written = report.make_report(_records(tmp_path / "again", specs), str(tmp_path / "out"),
+                                 reps=300)
+    data = json.load(open(tmp_path / "out" / "aggregate_cheetah_goal_obstacle.json"))
+    assert str(tmp_path / "out" / "aggregate_cheetah_goal_obstacle.json") in written["json"]
+    by_id = {g["id"]: g for g in data["groups"]}
+    assert by_id["smerl"]["iqm"]["point"] == pytest.approx(stats["iqm"]["smerl"][0])
+    assert by_id["smerl"]["iqm"]["ci95"] == pytest.approx(list(stats["iqm"]["smerl"][1:]))
+    poi = {(p["x"], p["y"]): p for p in data["rliable"]["probability_of_improvement"]}
+    assert poi[("smerl", "sac")]["point"] == 1.0
+    text = open(tmp_path / "out" / "report.md").read()
+    assert "| 1.000 | SMERL | SAC (1 Policy) | [1.000, 1.000] |" in text
+
+
+def test_figure7_is_drawn_for_sac_diayn_alpha_sweeps(tmp_path):
+    specs = [(f"sd-a{a}-s0", "sac_diayn", 0, [a, 2 * a, 3 * a], {"alpha": a})
+             for a in (0.1, 0.5, 1.0, 10.0)]
+    specs += [("smerl-s0", "smerl", 0, [1.0, 1.0, 1.0], {})]
+    written = report.make_report(_records(tmp_path, specs), str(tmp_path / "out"), reps=20)
+    names = {os.path.basename(p) for p in written["png"]}
+    assert "sensitivity_cheetah_goal_obstacle_sac_diayn_alpha.png" in names
+    assert not {n for n in names if n.startswith("sensitivity_") and "sac_diayn" not in n}
+    assert "sensitivity_cheetah_goal_obstacle_sac_diayn_eps.png" not in names
+
+
+def test_figure6_draws_alpha_and_eps_curves_of_the_smerl_sweep(tmp_path):
+    points = [(0.1, 0.1), (0.5, 0.1), (1.0, 0.1), (10.0, 0.1), (1.0, 0.2), (1.0, 0.3)]
+    specs = [(f"smerl-a{a}-e{e}-s0", "smerl", 0, [a, e, 1.0], {"alpha": a, "eps_fraction": e})
+             for a, e in points]
+    runs = _records(tmp_path, specs, perturbation="force_pulse")
+    assert len(report.aggregate(runs, "cheetah_goal", "force_pulse")) == 6
+    written = report.make_report(runs, str(tmp_path / "out"), reps=20)
+    names = {os.path.basename(p) for p in written["png"]}
+    assert {"sensitivity_cheetah_goal_force_pulse_alpha.png",
+            "sensitivity_cheetah_goal_force_pulse_eps.png"} <= names
