@@ -1,0 +1,117 @@
+"""Copy the small artefacts of finished runs into a results directory (for committing).
+
+    python -m launchers.collect --root=~/runs/cheetah_goal --out=results/cheetah_goal
+
+Per finished run directory (one holding ``final.json``) under ``--root``: ``config.json``,
+``final.json``, ``code.json``, ``metrics.csv`` (gzip-compressed to ``metrics.csv.gz``; the report
+reads either), ``eval/*.json``, ``checkpoints/policy.pt`` (the trained networks: enough to
+evaluate, record or report again without retraining) and ``recordings/*.paths.npz`` (the report's
+path figures). Never the training checkpoint ``latest.pt`` (it holds the replay buffer), TensorBoard
+events or ``.rrd`` recordings. From the root itself: ``r_sac.json``, ``reproduce.json``,
+``sweep.json``, ``logs/`` and ``report/``. Unfinished runs are skipped and named. Files are
+copied only when new or changed, so collecting again as more runs finish is cheap.
+"""
+
+from __future__ import annotations
+
+import filecmp
+import glob
+import gzip
+import os
+import shutil
+import sys
+
+from absl import flags
+
+from launchers import common
+
+FLAGS = flags.FLAGS
+
+RUN_FILES = ("config.json", "final.json", "code.json", "checkpoints/policy.pt")
+RUN_GLOBS = ("eval/*.json", "recordings/*.paths.npz")
+ROOT_FILES = ("r_sac.json", "reproduce.json", "sweep.json")
+ROOT_DIRS = ("logs", "report")
+
+
+def _copy(src: str, dst: str) -> bool:
+    if os.path.exists(dst) and filecmp.cmp(src, dst, shallow=False):
+        return False
+    os.makedirs(os.path.dirname(dst), exist_ok=True)
+    tmp = dst + ".tmp"
+    shutil.copyfile(src, tmp)
+    os.replace(tmp, dst)
+    return True
+
+
+def _gzip(src: str, dst: str) -> bool:
+    """Compresses ``src`` to ``dst`` (mtime 0 in the header, so the bytes depend on the content
+    only and an unchanged file is not rewritten)."""
+    with open(src, "rb") as f:
+        data = f.read()
+    tmp = dst + ".tmp"
+    with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0,
+                                                filename="") as z:
+        z.write(data)
+    if os.path.exists(dst) and filecmp.cmp(tmp, dst, shallow=False):
+        os.unlink(tmp)
+        return False
+    os.replace(tmp, dst)
+    return True
+
+
+def collect(root: str, out: str) -> dict:
+    root, out = os.path.expanduser(root), os.path.expanduser(out)
+    if not os.path.isdir(root):
+        raise common.UserError(f"--root {root} is not a directory")
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise common.UserError(f"--out {out} exists and is not a directory")
+    if os.path.realpath(out) == os.path.realpath(root):
+        raise common.UserError("--out must differ from --root")
+    copied, finished, unfinished = 0, [], []
+    for cfg in sorted(glob.glob(os.path.join(root, "*", "config.json"))):
+        run = os.path.dirname(cfg)
+        name = os.path.basename(run)
+        if not os.path.exists(os.path.join(run, "final.json")):
+            unfinished.append(name)
+            continue
+        finished.append(name)
+        dst = os.path.join(out, name)
+        for rel in RUN_FILES:
+            if os.path.exists(os.path.join(run, rel)):
+                copied += _copy(os.path.join(run, rel), os.path.join(dst, rel))
+        for pattern in RUN_GLOBS:
+            for src in sorted(glob.glob(os.path.join(run, pattern))):
+                copied += _copy(src, os.path.join(dst, os.path.relpath(src, run)))
+        metrics = os.path.join(run, "metrics.csv")
+        if os.path.exists(metrics):
+            os.makedirs(dst, exist_ok=True)
+            copied += _gzip(metrics, os.path.join(dst, "metrics.csv.gz"))
+    for rel in ROOT_FILES:
+        if os.path.exists(os.path.join(root, rel)):
+            copied += _copy(os.path.join(root, rel), os.path.join(out, rel))
+    for d in ROOT_DIRS:
+        for src in sorted(glob.glob(os.path.join(root, d, "**", "*"), recursive=True)):
+            if os.path.isfile(src):
+                copied += _copy(src, os.path.join(out, os.path.relpath(src, root)))
+    print(f"collected {len(finished)} finished runs into {out} ({copied} files written)"
+          + (f"; not finished, skipped: {', '.join(unfinished)}" if unfinished else ""),
+          file=sys.stderr)
+    return {"finished": finished, "unfinished": unfinished, "written": copied}
+
+
+def define_flags() -> None:
+    """Command-line flags; defined only when this module is the program (not when imported)."""
+    flags.DEFINE_string("root", None, "a directory of run directories (a reproduce or sweep root)")
+    flags.DEFINE_string("out", None, "the results directory to write")
+
+
+def main(argv):
+    del argv  # (positional arguments are refused by common.main_with_errors)
+    if not FLAGS.root or not FLAGS.out:
+        raise common.UserError("--root and --out are required")
+    collect(FLAGS.root, FLAGS.out)
+
+
+if __name__ == "__main__":
+    define_flags()
+    common.main_with_errors(main)
