@@ -127,12 +127,18 @@ def load_run(workdir: str) -> dict:
 def training_summary(metrics_csv: str, last_fraction: float = 0.2) -> dict | None:
     """Per latent, over the training episodes of the last ``last_fraction`` of env steps: the
     number of episodes, their mean task return and the fraction whose gate was open (SMERL's
-    diversity reward applied). None without a metrics file."""
+    diversity reward applied). Reads ``metrics.csv`` or, where a committed result keeps it
+    compressed, ``metrics.csv.gz``; None without either."""
     import csv
+    import gzip
 
-    if not os.path.exists(metrics_csv):
+    if os.path.exists(metrics_csv):
+        f = open(metrics_csv, newline="")
+    elif os.path.exists(metrics_csv + ".gz"):
+        f = gzip.open(metrics_csv + ".gz", "rt", newline="")
+    else:
         return None
-    with open(metrics_csv, newline="") as f:
+    with f:
         rows = [r for r in csv.DictReader(f) if r.get("row") == "episode"]
     if not rows:
         return None
