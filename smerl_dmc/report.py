@@ -574,6 +574,16 @@ def robustness_table(agg: dict, task: str, perturbation: str, costs=None, eps=No
     return "\n".join(lines) + "\n"
 
 
+def _curves(ax, agg: dict, x=None) -> None:
+    """Each group's mean over seeds against the levels (or ``x``), with a ±0.5·std band."""
+    for m in agg:
+        a = agg[m]
+        xs = np.asarray(a["levels"] if x is None else x)
+        (line,) = ax.plot(xs, a["mean"], label=a["label"], **_style(agg, m))
+        ax.fill_between(xs, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.25,
+                        color=line.get_color())
+
+
 def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path: str) -> str:
     """Figure 8 with the exact x axis: every method's reported return against the cost of
     passing each level (in ε where SMERL's ε is known), the ε-ball's edge (cost = ε) marked."""
@@ -583,13 +593,8 @@ def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path:
     import matplotlib.pyplot as plt
 
     unit = eps[0] if eps else 1.0
-    x = np.asarray(costs) / unit
     fig, ax = plt.subplots(figsize=(6.5, 4))
-    for m in agg:
-        a = agg[m]
-        (line,) = ax.plot(x, a["mean"], label=a["label"], **_style(agg, m))
-        ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.2,
-                        color=line.get_color())
+    _curves(ax, agg, np.asarray(costs) / unit)
     if eps:
         ax.axvline(1.0, color="gray", linestyle="--", label="cost = ε (ε-ball edge)")
     ax.set_xlabel("exact cost of passing, R_M(π*_M) − R_M(π*_M′)"
@@ -610,12 +615,7 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 4))
-    for m in agg:
-        a = agg[m]
-        x = np.asarray(a["levels"])
-        (line,) = ax.plot(x, a["mean"], label=a["label"], **_style(agg, m))
-        ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.3,
-                        color=line.get_color())
+    _curves(ax, agg)
     ax.set_xlabel(condition_xlabel(perturbation))
     ax.set_ylabel("episode return (selected latent)")
     ax.set_title(f"{task} + {condition_label(perturbation)}")
