@@ -22,11 +22,13 @@ setup(
         # library arch 7 does not import under pandas 3
         "rliable==1.2.0",
         "pandas>=2.0,<3",
+        # its package data holds the Gym MuJoCo models of the paper's code (robot="gym")
+        "gymnasium>=1.0",
     ],
     extras_require={
-        "test": ["pytest>=8", "ruff>=0.6", "shimmy>=2.0", "gymnasium>=1.0", "imageio>=2.30",
+        "test": ["pytest>=8", "ruff>=0.6", "shimmy>=2.0", "imageio>=2.30",
                  "stable-baselines3>=2.3"],
-        "bench": ["shimmy>=2.0", "gymnasium>=1.0", "imageio>=2.30", "stable-baselines3>=2.3"],
+        "bench": ["shimmy>=2.0", "imageio>=2.30", "stable-baselines3>=2.3"],
         "ray": ["ray[default]>=2.40"],
     },
 )

@@ -12,6 +12,9 @@ motion on each of a few bodies, written into MuJoCo's external body forces
 | hopper_velocity | torso, foot | x, z | (4,) |
 | nav2d | point | x, y (the point's plane) | (2,) |
 
+The Gym robots (``robot="gym"``) have the same bodies under Gym's names
+(``GYM_ADVERSARY_BODIES``: the walker's feet are ``foot`` and ``foot_left``).
+
 The adversary's action reaches physics **only** through this hook::
 
     env = tasks.load("walker_velocity", seed=0, adversary=6.0)   # or attach(env, bound=6.0)
@@ -37,7 +40,7 @@ import math
 import numpy as np
 from dm_env import specs
 
-from tasks.perturbations import Perturbation
+from tasks.perturbations import Perturbation, robot_kind
 
 #: bodies the adversary pushes, per task (dm body names; the first is the torso)
 ADVERSARY_BODIES = {
@@ -46,6 +49,13 @@ ADVERSARY_BODIES = {
     "hopper_velocity": ("torso", "foot"),
     "nav2d": ("point",),
 }
+#: the same bodies on the Gym robots (Gym's body names)
+GYM_ADVERSARY_BODIES = {
+    "cheetah_goal": ("torso", "bfoot", "ffoot"),
+    "walker_velocity": ("torso", "foot", "foot_left"),
+    "hopper_velocity": ("torso", "foot"),
+}
+ROBOT_ADVERSARY_BODIES = {"dm": ADVERSARY_BODIES, "gym": GYM_ADVERSARY_BODIES}
 #: world axes of the 2D force, per task: the plane of motion
 ADVERSARY_AXES = {
     "cheetah_goal": ("x", "z"),
@@ -70,10 +80,11 @@ class AdversaryHook(Perturbation):
             raise ValueError(f"adversary bound must be a finite force >= 0 (N); got {bound!r}")
         super().__init__(task, bound)
         name = task.task_name
-        if name not in ADVERSARY_BODIES:
+        bodies = ROBOT_ADVERSARY_BODIES[robot_kind(task)]
+        if name not in bodies:
             raise ValueError(f"no adversary bodies for task {name!r}; valid tasks: "
-                             f"{', '.join(ADVERSARY_BODIES)}")
-        self._body_names = ADVERSARY_BODIES[name]
+                             f"{', '.join(bodies)}")
+        self._body_names = bodies[name]
         self._axes = ADVERSARY_AXES[name]
         root = task.robot.mjcf_model
         self._bodies = []

@@ -8,7 +8,9 @@ change the physics (see docs/tasks.md, "Parity fixes"):
 - its visual settings conflict with the suite's on attach.
 
 ``PlanarArena`` undoes all of these and adds the floor plane with the friction the suite floor
-gets from its model's defaults.
+gets from its model's defaults. For the Gym robots (tasks/robots.py) the floor takes the Gym
+floor's compiled contact parameters instead (``floor_contact``), and the arena compiles angles in
+the robot XML's unit (``angle``: Gym's half_cheetah.xml is written in radians).
 """
 
 from __future__ import annotations
@@ -28,12 +30,14 @@ SUITE_FLOOR_FRICTION = {
 class PlanarArena(composer.Arena):
     """Empty arena with a floor plane and the suite's solver options."""
 
-    def _build(self, name="arena", floor_friction=(1.0, 0.005, 0.0001), floor_size=(100, 2, 0.5)):
+    def _build(self, name="arena", floor_friction=(1.0, 0.005, 0.0001), floor_size=(100, 2, 0.5),
+               angle="degree", floor_contact=None):
         super()._build(name=name)
         root = self._mjcf_root
         # The suite XMLs are written in degrees and mjcf does not convert angles on attach.
-        # Everything built in this package uses quaternions/fromto, so 'degree' is safe for it.
-        root.compiler.angle = "degree"
+        # Everything built in this package uses quaternions/fromto, so either unit is safe for
+        # it; the attached robot's XML decides.
+        root.compiler.angle = angle
         root.option.cone = "pyramidal"
         root.option.noslip_iterations = 0
         root.option.noslip_tolerance = None
@@ -56,6 +60,9 @@ class PlanarArena(composer.Arena):
             "geom", name="floor", type="plane", size=floor_size, material="grid",
             friction=floor_friction, contype=1, conaffinity=1, condim=3,
         )
+        if floor_contact:  # e.g. robots.gym_floor_contact(spec): friction, solref, solimp, ...
+            for key, value in floor_contact.items():
+                setattr(self._floor, key, value)
         root.worldbody.add("light", name="top_light", pos=(0, 0, 4), dir=(0, 0, -1),
                            directional="true")
 

@@ -117,7 +117,8 @@ class _Extras:
         if self.perturbation is None:
             raise ValueError(f"this {self.task_name} environment has no perturbation, so it has "
                              "no level to set")
-        level = _perturbations.check_level(self.task_name, self.perturbation.name, level)
+        level = _perturbations.check_level(self.task_name, self.perturbation.name, level,
+                                           _perturbations.robot_kind(self._task))
         self.perturbation.set_level(self._physics, level)
         self._reset_next_step = True
 
@@ -125,7 +126,10 @@ class _Extras:
         """Which environment a state belongs to: task/perturbation name and model sizes."""
         m = self._physics.model.ptr
         pert = self.perturbation.name if self.perturbation is not None else ""
-        code = zlib.crc32(f"{self.task_name}/{pert}".encode())
+        robot = _perturbations.robot_kind(self._task)
+        # (the dm robots' fingerprint predates the robot option: it stays as it was)
+        suffix = "" if robot == "dm" else f"/{robot}"
+        code = zlib.crc32(f"{self.task_name}/{pert}{suffix}".encode())
         return np.array([code, m.nq, m.nv, m.nu, m.na, m.nbody, m.ngeom], np.int64)
 
     def set_state(self, state: dict) -> None:

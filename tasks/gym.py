@@ -3,6 +3,7 @@
     import tasks.gym
     env = tasks.gym.make("cheetah_goal", seed=0)               # a gymnasium.Env
     env = tasks.gym.make("cheetah_goal", perturbation="force", level=500.0)
+    env = tasks.gym.make("hopper_velocity", robot="gym", seed=0)  # the paper's Gym hopper
 
     from stable_baselines3 import SAC
     SAC("MlpPolicy", env).learn(10_000)
@@ -13,9 +14,10 @@ action space, ``terminated`` on a zero discount, ``truncated`` at the time limit
 ``flatten=True`` (default), ``gymnasium.wrappers.FlattenObservation`` (one float vector, what
 SB3's ``MlpPolicy`` needs; keys in sorted order, Gymnasium's Dict convention).
 
-``shimmy`` and ``gymnasium`` are optional: ``pip install shimmy gymnasium imageio`` (shimmy
-imports Gymnasium's MuJoCo renderer, which needs ``imageio``). The training stack of this
-project does not use them.
+``shimmy`` is optional: ``pip install shimmy imageio`` (shimmy imports Gymnasium's MuJoCo
+renderer, which needs ``imageio``); ``gymnasium`` is a core dependency (its package data holds
+the Gym robot models, ``robot="gym"``). The training stack of this project does not use
+shimmy.
 """
 
 from __future__ import annotations
@@ -39,7 +41,8 @@ def _import_wrappers():
 
 def make(name: str, *, perturbation: str | None = None, level: float = 0.0,
          seed: int | None = None, flatten: bool = True, **options: Any):
-    """A ``gymnasium.Env`` of task ``name`` (arguments as ``tasks.load``; see module docstring).
+    """A ``gymnasium.Env`` of task ``name`` (arguments as ``tasks.load``, the locomotion tasks'
+    ``robot="dm" | "gym"`` included; see module docstring).
 
     ``env.reset(seed=s)`` reseeds the wrapped environment's random state (shimmy's behaviour);
     ``env.unwrapped._env`` is the underlying ``tasks.load`` environment.

@@ -15,6 +15,11 @@ Healthy rules (checked on the dm models, see docs/tasks.md "Healthy thresholds")
 - hopper: state finite and ``|qpos (no root slides), qvel| < 100``, ``torso z > 0.7 * s``,
   ``|pitch| < 0.2`` with ``s`` the ratio of the dm hopper's standing torso height to Gym's
   (the dm hopper is smaller).
+
+``robot="gym"`` runs the same tasks on the Gym models of the official code (tasks/robots.py)
+with the official rules unscaled: walker ``0.8 < z < 2.0``, ``|pitch| < 1``; hopper finite,
+``|qpos[2:], qvel| < 100``, ``z > 0.7``, ``|pitch| < 0.2``, where z is ``qpos`` of the root z
+slide, as the official code reads it (``qpos[1]``: the torso's world z in the Gym models).
 """
 
 from __future__ import annotations
@@ -25,12 +30,29 @@ import numpy as np
 
 from tasks.arenas import SUITE_FLOOR_FRICTION, PlanarArena
 from tasks.base import SmerlTask
-from tasks.robots import CHEETAH, HOPPER, WALKER, RobotSpec, SuiteRobot
+from tasks.robots import (
+    CHEETAH,
+    HOPPER,
+    ROBOT_KINDS,
+    ROBOTS_BY_KIND,
+    WALKER,
+    RobotSpec,
+    SuiteRobot,
+    gym_floor_contact,
+)
 
 # Standing torso heights used to scale the hopper threshold (torso body frame, world z).
 GYM_HOPPER_STANDING_Z = 1.25
 DM_HOPPER_STANDING_Z = 1.0  # torso body pos in dm_control/suite/hopper.xml
 HOPPER_MIN_Z = 0.7 * DM_HOPPER_STANDING_Z / GYM_HOPPER_STANDING_Z  # 0.56
+GYM_HOPPER_MIN_Z = 0.7  # the official rule, on the Gym hopper it was written for
+
+
+def robot_spec(name: str, robot: str) -> RobotSpec:
+    """The spec of robot ``name`` ("cheetah", "walker", "hopper") of kind ``robot``."""
+    if robot not in ROBOT_KINDS:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOT_KINDS)}")
+    return ROBOTS_BY_KIND[robot][name]
 
 
 def _view(array: np.ndarray, index) -> callable:
@@ -44,10 +66,27 @@ def _view(array: np.ndarray, index) -> callable:
 
 class _SuiteRobotTask(SmerlTask):
     def __init__(self, spec: RobotSpec, max_episode_steps: int):
-        arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION[spec.name])
-        robot = SuiteRobot(spec)
+        if spec.kind == "gym":
+            # The Gym floor's own contact parameters; angles in the Gym XML's unit.
+            robot = SuiteRobot(spec)
+            arena = PlanarArena(angle=robot.mjcf_model.compiler.angle or "degree",
+                                floor_contact=gym_floor_contact(spec))
+            # composer's arena gives every body (the attachment frame included) at least
+            # 1e-5 kg; that massive static frame is the kinematic tree's root and shifts its
+            # centre of mass, which changes the round-off of everything computed around it.
+            # Massless, the frame leaves the Gym robot's numbers exactly as gymnasium's.
+            arena.mjcf_model.compiler.boundmass = None
+            arena.mjcf_model.compiler.boundinertia = None
+        else:
+            arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION[spec.name])
+            robot = SuiteRobot(spec)
         super().__init__(arena, robot, physics_timestep=spec.physics_timestep,
                          substeps=spec.substeps, max_episode_steps=max_episode_steps)
+
+    @property
+    def robot_kind(self) -> str:
+        """``"dm"`` (dm_control.suite's robot) or ``"gym"`` (Gym's, the paper's)."""
+        return self._robot.spec.kind
 
     def initialize_robot(self, physics, random_state):
         self._robot.initialize_state(physics, random_state)
@@ -62,8 +101,9 @@ class CheetahGoal(_SuiteRobotTask):
     task_name = "cheetah_goal"
 
     def __init__(self, goal: float = 3.0, goal_radius: float = 0.5,
-                 max_episode_steps: int = 500):
-        super().__init__(CHEETAH, max_episode_steps)
+                 max_episode_steps: int = 500, robot: str = "dm"):
+        super().__init__(CHEETAH if robot == "dm" else robot_spec("cheetah", robot),
+                         max_episode_steps)
         self._goal = float(goal)
         self._goal_radius = float(goal_radius)
 
@@ -91,6 +131,10 @@ class LocomotionVelocity(_SuiteRobotTask):
         self._alive_bonus = float(alive_bonus)
         self._ctrl_cost = float(ctrl_cost)
         self._state_views = None
+        # the height the health rule tests: the torso body's world z (dm: its rootz is a
+        # displacement), or the root z slide's qpos as the official code reads it (Gym)
+        robot = self._robot
+        self._height = robot.root_z if spec.kind == "gym" else robot.torso_height
 
     def after_compile(self, physics, random_state):
         super().after_compile(physics, random_state)
@@ -103,7 +147,7 @@ class LocomotionVelocity(_SuiteRobotTask):
 
     def healthy(self) -> bool:
         robot = self._robot
-        z = robot.torso_height()
+        z = self._height()
         pitch = robot.pitch()
         ok = self._z_lo < z < self._z_hi and abs(pitch) < self._max_pitch
         if ok and self._state_bound is not None:
@@ -126,14 +170,17 @@ class LocomotionVelocity(_SuiteRobotTask):
 class WalkerVelocity(LocomotionVelocity):
     task_name = "walker_velocity"
 
-    def __init__(self, max_episode_steps: int = 200):
-        super().__init__(WALKER, z_range=(0.8, 2.0), max_pitch=1.0, state_bound=None,
+    def __init__(self, max_episode_steps: int = 200, robot: str = "dm"):
+        spec = WALKER if robot == "dm" else robot_spec("walker", robot)
+        super().__init__(spec, z_range=(0.8, 2.0), max_pitch=1.0, state_bound=None,
                          max_episode_steps=max_episode_steps)
 
 
 class HopperVelocity(LocomotionVelocity):
     task_name = "hopper_velocity"
 
-    def __init__(self, max_episode_steps: int = 200):
-        super().__init__(HOPPER, z_range=(HOPPER_MIN_Z, math.inf), max_pitch=0.2,
+    def __init__(self, max_episode_steps: int = 200, robot: str = "dm"):
+        spec = HOPPER if robot == "dm" else robot_spec("hopper", robot)
+        min_z = HOPPER_MIN_Z if spec.kind == "dm" else GYM_HOPPER_MIN_Z
+        super().__init__(spec, z_range=(min_z, math.inf), max_pitch=0.2,
                          state_bound=100.0, max_episode_steps=max_episode_steps)

@@ -64,6 +64,21 @@ LEVELS = {
     ("nav2d", "barrier"): _grid(-0.25, 0.30, 0.025),
 }
 
+#: the level grids of the Gym robots (``robot="gym"``): the paper's, unscaled (the models the
+#: paper's grids were made for)
+GYM_LEVELS = {key: (_grid(0.0, 0.575, 0.025) if key == ("hopper_velocity", "obstacle")
+                    else grid.copy())
+              for key, grid in LEVELS.items() if key[0] != "nav2d"}
+#: ``ROBOT_LEVELS[robot][(task, perturbation)]``
+ROBOT_LEVELS = {"dm": LEVELS, "gym": GYM_LEVELS}
+GYM_OBSTACLE_SIZE_SCALE = {"cheetah_goal": 1.0, "walker_velocity": 1.0, "hopper_velocity": 1.0}
+
+
+def robot_kind(task) -> str:
+    """The kind of a task's robot: ``"gym"`` for the Gym models, else ``"dm"`` (nav2d too)."""
+    return getattr(task, "robot_kind", "dm")
+
+
 WINDOW_START = 10  # the official perturbations start at control step 10
 PULSE_END = 15  # the force pulse: steps 10..15 inclusive
 
@@ -76,11 +91,11 @@ def parse_level(level) -> float:
         raise ValueError(f"level must be a number; got {level!r}") from None
 
 
-def check_level(task_name: str, perturbation: str, level) -> float:
-    """``level`` as a float inside the range of the (task, perturbation) grid, else ValueError
-    (values between grid points are allowed)."""
+def check_level(task_name: str, perturbation: str, level, robot: str = "dm") -> float:
+    """``level`` as a float inside the range of the (task, perturbation) grid of ``robot``'s
+    level grids, else ValueError (values between grid points are allowed)."""
     level = parse_level(level)
-    grid = LEVELS[(task_name, perturbation)]
+    grid = ROBOT_LEVELS[robot][(task_name, perturbation)]
     lo, hi = float(grid[0]), float(grid[-1])
     if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
         raise ValueError(
@@ -166,13 +181,18 @@ OBSTACLE_X = {"cheetah_goal": 0.001, "walker_velocity": 2.5, "hopper_velocity": 
 OBSTACLE_HALF_SIZE = (0.01, 0.4)  # 2 cm thick along x, 80 cm wide
 OBSTACLE_TALL = 1.0  # the compiled box is 1 m tall; its top is moved to h
 OBSTACLE_BELOW = 0.01  # h = 0: the top sits this far below the floor (flush still touches)
+#: the Gym robots' soft contacts (the cheetah's solimp starts at 0) let a geom sink more than
+#: 1 cm into the floor: their h = 0 box sits 10 cm below it (h = 0 is then exactly no box)
+GYM_OBSTACLE_BELOW = 0.1
 
 
 class BoxObstacle(composer.Entity):
     """A static box (no joint) whose top is moved to ``height`` without recompiling."""
 
-    def _build(self, x: float, height: float, name: str = "obstacle"):
+    def _build(self, x: float, height: float, name: str = "obstacle",
+               below: float = OBSTACLE_BELOW):
         self._mjcf_root = mjcf.RootElement(model=name)
+        self._below = float(below)
         self._x = float(x)
         self._height = float(height)
         hx, hy = OBSTACLE_HALF_SIZE
@@ -194,9 +214,14 @@ class BoxObstacle(composer.Entity):
     def height(self) -> float:
         return self._height
 
+    @property
+    def below(self) -> float:
+        """How far below the floor the top sits at h = 0."""
+        return self._below
+
     def geom_pos(self, height: float) -> tuple[float, float, float]:
         half = OBSTACLE_TALL / 2
-        z = height - half if height > 0 else -half - OBSTACLE_BELOW
+        z = height - half if height > 0 else -half - self._below
         return (self._x, 0.0, z)
 
     def set_height(self, physics, height: float) -> None:
@@ -232,8 +257,9 @@ class ObstaclePerturbation(Perturbation):
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
-        self._x = OBSTACLE_X[task.task_name]
-        self._prop = BoxObstacle(x=self._x, height=self._level)
+        self._x = OBSTACLE_X[task.task_name]  # the official x, for either robot
+        below = GYM_OBSTACLE_BELOW if robot_kind(task) == "gym" else OBSTACLE_BELOW
+        self._prop = BoxObstacle(x=self._x, height=self._level, below=below)
         task.arena.attach(self._prop)
 
     @property
@@ -255,7 +281,7 @@ class ObstaclePerturbation(Perturbation):
             height=self._level,
             prop_position=list(self._prop.geom_pos(self._level)),
             prop_half_size=[hx, hy, OBSTACLE_TALL / 2],
-            prop_top_z=self._level if self._level > 0 else -OBSTACLE_BELOW,
+            prop_top_z=self._level if self._level > 0 else -self._prop.below,
         )
         return d
 
@@ -282,6 +308,14 @@ FORCE_CALIBRATION = {
     "hopper_velocity": ForceCalibration("knee", 1.0, 0.2, "leg_joint (dof 4)"),
 }
 
+#: the Gym robots: the official joint (dof 4 of the Gym models) and force (-level), unscaled
+GYM_FORCE_CALIBRATION = {
+    "cheetah_goal": ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
+    "walker_velocity": ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
+    "hopper_velocity": ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
+}
+ROBOT_FORCE_CALIBRATION = {"dm": FORCE_CALIBRATION, "gym": GYM_FORCE_CALIBRATION}
+
 FORCE_MODES = ("pulse", "sustained")
 
 
@@ -295,7 +329,7 @@ class ForcePerturbation(_WindowedPerturbation):
         if mode not in FORCE_MODES:
             raise ValueError(f"force mode must be one of {FORCE_MODES}; got {mode!r}")
         self._mode = mode
-        cal = FORCE_CALIBRATION[task.task_name]
+        cal = ROBOT_FORCE_CALIBRATION[robot_kind(task)][task.task_name]
         self._calibration = cal
         if scale is not None:
             try:
@@ -377,13 +411,24 @@ MOTOR_FAILURE_ACTUATORS = {
 }
 
 
+#: the Gym robots: the official indices (cheetah 0, 1, 4, 5; walker and hopper 0, 1), by the
+#: Gym actuator names (walker and hopper motors are named after their joints, tasks/robots.py)
+GYM_MOTOR_FAILURE_ACTUATORS = {
+    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5]
+    "walker_velocity": ("thigh_joint", "leg_joint"),  # [0, 1]: right thigh and knee
+    "hopper_velocity": ("thigh_joint", "leg_joint"),  # [0, 1]: the foot remains
+}
+ROBOT_MOTOR_FAILURE_ACTUATORS = {"dm": MOTOR_FAILURE_ACTUATORS,
+                                 "gym": GYM_MOTOR_FAILURE_ACTUATORS}
+
+
 class MotorPerturbation(_WindowedPerturbation):
     name = "motor"
     level_settable = True  # the level only sets the window's length
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
-        names = MOTOR_FAILURE_ACTUATORS[task.task_name]
+        names = ROBOT_MOTOR_FAILURE_ACTUATORS[robot_kind(task)][task.task_name]
         self._names = names
         self._index = np.asarray([task.robot.actuator_index(n) for n in names], np.intp)
         self._apply_level(level)

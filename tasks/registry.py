@@ -8,6 +8,7 @@ from tasks import adversary as adversary_hooks
 from tasks import environment, perturbations
 from tasks.locomotion import CheetahGoal, HopperVelocity, WalkerVelocity
 from tasks.navigation import Nav2D
+from tasks.robots import ROBOT_KINDS
 
 TASKS = ("nav2d", "cheetah_goal", "walker_velocity", "hopper_velocity")
 
@@ -30,6 +31,10 @@ _ENV_CLASSES = {"fast": environment.FastEnvironment, "composer": environment.Com
 
 #: options every task accepts, with defaults
 COMMON_OPTIONS = {"backend": "fast"}
+#: options of the locomotion tasks, with defaults: ``robot`` is ``"dm"`` (dm_control.suite's
+#: robots) or ``"gym"`` (the Gym models of the paper's code; tasks/robots.py, docs/tasks.md)
+ROBOT_TASKS = ("cheetah_goal", "walker_velocity", "hopper_velocity")
+ROBOT_OPTIONS = {"robot": "dm"}
 
 
 def _check_name(name):
@@ -45,11 +50,25 @@ def _check_perturbation(name, perturbation):
             f"{', '.join(valid)} (or None)")
 
 
-def levels(name: str, perturbation: str) -> np.ndarray:
-    """The paper's level grid for (task, perturbation); see docs/tasks.md."""
+def _check_robot(name, robot):
+    if robot is None or (robot == "dm" and name not in ROBOT_TASKS):
+        return "dm"  # (nav2d's point: only the default grids)
+    if name not in ROBOT_TASKS:
+        raise ValueError(f"task {name!r} has no robot option; tasks with one: "
+                         f"{', '.join(ROBOT_TASKS)}")
+    if robot not in ROBOT_KINDS:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOT_KINDS)}")
+    return robot
+
+
+def levels(name: str, perturbation: str, robot: str = "dm") -> np.ndarray:
+    """The paper's level grid for (task, perturbation) on ``robot`` (``"dm"``: the hopper's
+    obstacle heights scaled to the dm hopper; ``"gym"``: the paper's, unscaled); see
+    docs/tasks.md."""
     _check_name(name)
     _check_perturbation(name, perturbation)
-    return perturbations.LEVELS[(name, perturbation)].copy()
+    robot = _check_robot(name, robot)
+    return perturbations.ROBOT_LEVELS[robot][(name, perturbation)].copy()
 
 
 def reference_returns(name: str, perturbation: str, levels) -> dict | None:
@@ -66,6 +85,8 @@ def options(name: str, perturbation: str | None = None) -> dict:
     """The keyword options ``load`` accepts for (task, perturbation), with their defaults."""
     _check_name(name)
     opts = dict(COMMON_OPTIONS)
+    if name in ROBOT_TASKS:
+        opts.update(ROBOT_OPTIONS)
     if perturbation is not None:
         _check_perturbation(name, perturbation)
         opts.update(perturbations.PERTURBATION_CLASSES[perturbation].OPTIONS)
@@ -84,7 +105,9 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
         (values between grid points are allowed); must be 0 without a perturbation.
       seed: seed (or RandomState) of the environment's random number generator (initial
         states). ``None``: seeded from the OS.
-      **options_: ``backend`` (``'fast'``, default, or ``'composer'``); force: ``mode``
+      **options_: ``backend`` (``'fast'``, default, or ``'composer'``); locomotion tasks:
+        ``robot`` (``'dm'``, default: dm_control.suite's robot; ``'gym'``: the Gym model of the
+        paper's code, with its level grids ``levels(name, perturbation, 'gym')``); force: ``mode``
         (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end) and ``scale``
         (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,
         ``'u'``). ``options(name, perturbation)`` lists them.
@@ -111,6 +134,7 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
     backend = opts.pop("backend")
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid backends: {', '.join(BACKENDS)}")
+    robot = _check_robot(name, opts.pop("robot", None))
     if perturbation is None:
         level = perturbations.parse_level(level)
         if level != 0.0:
@@ -118,8 +142,8 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
                 f"level={level} given without a perturbation; choose one of "
                 f"{', '.join(PERTURBATIONS[name])}")
     else:
-        level = perturbations.check_level(name, perturbation, level)
-    task = _TASK_CLASSES[name]()
+        level = perturbations.check_level(name, perturbation, level, robot)
+    task = _TASK_CLASSES[name](robot=robot) if name in ROBOT_TASKS else _TASK_CLASSES[name]()
     hook = None
     if perturbation is not None:
         hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)

@@ -1,9 +1,19 @@
-"""Robots: dm_control.suite's planar cheetah, walker and hopper as composer Entities, and a point.
+"""Robots: planar cheetah, walker and hopper as composer Entities, and a point.
 
-The suite XMLs are loaded unchanged from the installed dm_control and only the parts that conflict
-with (or silently change physics after) ``arena.attach`` are edited; see ``_fix_suite_model`` and
-docs/tasks.md. With these fixes the compiled physics equals ``dm_control.suite.load`` (tested in
-tests/test_tasks.py::test_physics_parity_with_suite).
+Two families of the three locomotion robots (``RobotSpec.kind``):
+
+- ``"dm"``: dm_control.suite's ``cheetah.xml``, ``walker.xml``, ``hopper.xml``, loaded from the
+  installed dm_control. With the fixes of ``_fix_suite_model`` the compiled physics equals
+  ``dm_control.suite.load`` (tests/test_tasks.py::test_physics_parity_with_suite).
+- ``"gym"``: the Gym MuJoCo models the paper's code used, gymnasium's ``half_cheetah.xml``,
+  ``walker2d.xml``, ``hopper.xml``, loaded from the installed gymnasium package data, with the
+  paper's frame skip 5 on the models' own physics timesteps and integrators. With the same
+  fixes plus the Gym floor's contact parameters on the arena floor (``gym_floor_contact``) the
+  states equal gymnasium's own environments stepped with the same model and frame skip
+  (tests/test_gym_robots.py).
+
+The XMLs are never copied: only the parts that conflict with (or silently change physics after)
+``arena.attach`` are edited in memory; see docs/tasks.md.
 """
 
 from __future__ import annotations
@@ -17,14 +27,27 @@ from dm_control import composer, mjcf, suite
 from dm_control.composer.observation import observable
 
 _SUITE_DIR = os.path.dirname(suite.__file__)
+ROBOT_KINDS = ("dm", "gym")
+
+
+def gym_assets_dir() -> str:
+    """gymnasium's MuJoCo model directory (``gymnasium/envs/mujoco/assets``), located without
+    importing gymnasium's MuJoCo environments (the XMLs are package data)."""
+    import importlib.util
+
+    spec = importlib.util.find_spec("gymnasium")
+    if spec is None or not spec.submodule_search_locations:
+        raise ImportError("the Gym robots need gymnasium (a core dependency of this package: "
+                          "pip install -e .)")
+    return os.path.join(list(spec.submodule_search_locations)[0], "envs", "mujoco", "assets")
 
 
 @dataclasses.dataclass(frozen=True)
 class RobotSpec:
-    """What the tasks and perturbations need to know about one suite robot."""
+    """What the tasks and perturbations need to know about one robot model."""
 
     name: str  # model name after attach; observation keys are "<name>/qpos", "<name>/qvel"
-    xml: str  # file in dm_control/suite
+    xml: str  # file in dm_control/suite ("dm") or gymnasium/envs/mujoco/assets ("gym")
     physics_timestep: float  # the suite model's own timestep (kept, for parity)
     substeps: int  # physics steps per control step (SMERL's control dt)
     root_x: str = "rootx"
@@ -36,6 +59,10 @@ class RobotSpec:
     init_qpos_noise: float = 0.0  # U(-n, n) added to qpos0 (the official reset noise)
     init_qvel_noise: float = 0.0  # U(-n, n) (walker, hopper) ...
     init_qvel_gaussian: float = 0.0  # ... or n * N(0, 1) (cheetah)
+    kind: str = "dm"  # "dm": dm_control.suite's model; "gym": gymnasium's (the paper's)
+    # limited joints clipped into range after the reset noise (the dm hopper's knee range
+    # excludes its qpos0; the official Gym resets do not clip)
+    clip_initial_qpos: bool = True
 
     @property
     def control_timestep(self) -> float:
@@ -56,22 +83,96 @@ HOPPER = RobotSpec(
 )
 ROBOTS = {spec.name: spec for spec in (CHEETAH, WALKER, HOPPER)}
 
+# The Gym models of the official code: their own physics timesteps and integrators (cheetah
+# 0.01 s Euler; walker and hopper 0.002 s RK4), frame skip 5 (control dt 0.05 / 0.01 / 0.01 s),
+# the official reset noise, velocities clipped at +-10 for walker and hopper (not the cheetah),
+# no clipping of the initial joint angles (the official resets do not clip).
+GYM_CHEETAH = RobotSpec(
+    name="cheetah", xml="half_cheetah.xml", physics_timestep=0.01, substeps=5, total_mass=14.0,
+    init_qpos_noise=0.1, init_qvel_gaussian=0.1, kind="gym", clip_initial_qpos=False,
+)
+GYM_WALKER = RobotSpec(
+    name="walker", xml="walker2d.xml", physics_timestep=0.002, substeps=5, qvel_clip=10.0,
+    init_qpos_noise=0.005, init_qvel_noise=0.005, kind="gym", clip_initial_qpos=False,
+)
+GYM_HOPPER = RobotSpec(
+    name="hopper", xml="hopper.xml", physics_timestep=0.002, substeps=5, qvel_clip=10.0,
+    init_qpos_noise=0.005, init_qvel_noise=0.005, kind="gym", clip_initial_qpos=False,
+)
+GYM_ROBOTS = {spec.name: spec for spec in (GYM_CHEETAH, GYM_WALKER, GYM_HOPPER)}
+#: the robot specs per kind: ``ROBOTS_BY_KIND[kind][name]``
+ROBOTS_BY_KIND = {"dm": ROBOTS, "gym": GYM_ROBOTS}
+
 
 def suite_xml_path(spec: RobotSpec) -> str:
     return os.path.join(_SUITE_DIR, spec.xml)
 
 
+def model_path(spec: RobotSpec) -> str:
+    """The robot's XML in the installed package it comes from (never copied)."""
+    if spec.kind == "gym":
+        return os.path.join(gym_assets_dir(), spec.xml)
+    return suite_xml_path(spec)
+
+
 @functools.cache
-def _default_density_total_mass(xml: str) -> float:
-    """Total mass of a suite model compiled without its settotalmass (default density 1000)."""
-    root = mjcf.from_path(os.path.join(_SUITE_DIR, xml))
+def _default_density_total_mass(path: str) -> float:
+    """Total mass of a model compiled without its settotalmass (default density 1000)."""
+    root = mjcf.from_path(path)
     root.compiler.settotalmass = None
     physics = mjcf.Physics.from_mjcf_model(root)
     return float(np.sum(physics.model.body_mass))
 
 
+@functools.cache
+def _total_mass_inertials(path: str, total_mass: float) -> tuple:
+    """(body name, inertial attributes) of every body of the model at ``path`` compiled alone
+    with its masses scaled to ``total_mass`` (``mj_setTotalmass``, what settotalmass does)."""
+    import mujoco
+
+    root = mjcf.from_path(path)
+    root.compiler.settotalmass = None
+    model = mjcf.Physics.from_mjcf_model(root).model.ptr
+    mujoco.mj_setTotalmass(model, float(total_mass))
+    out = []
+    for b in range(1, model.nbody):
+        out.append((mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b), {
+            "pos": model.body_ipos[b].tolist(), "quat": model.body_iquat[b].tolist(),
+            "mass": float(model.body_mass[b]), "diaginertia": model.body_inertia[b].tolist()}))
+    return tuple(out)
+
+
+_FLOOR_CONTACT_FIELDS = ("friction", "solref", "solimp", "margin", "gap", "solmix", "priority",
+                         "condim", "contype", "conaffinity")
+
+
+@functools.cache
+def _gym_floor_contact(xml: str) -> tuple:
+    import mujoco
+
+    root = mjcf.from_path(os.path.join(gym_assets_dir(), xml))
+    root.compiler.settotalmass = None  # (masses do not matter here; avoids its deprecation)
+    model = mjcf.Physics.from_mjcf_model(root).model.ptr
+    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    if g < 0:
+        raise ValueError(f"gymnasium's {xml} has no geom named 'floor'")
+    out = []
+    for field in _FLOOR_CONTACT_FIELDS:
+        value = getattr(model, "geom_" + field)[g]
+        value = np.asarray(value).tolist()
+        out.append((field, tuple(value) if isinstance(value, list) else value))
+    return tuple(out)
+
+
+def gym_floor_contact(spec: RobotSpec) -> dict:
+    """The compiled contact parameters of the Gym model's own floor geom (its friction,
+    solref, solimp, margin, ... come from the model's defaults), for the arena's floor."""
+    return dict(_gym_floor_contact(spec.xml))
+
+
 def _fix_suite_model(root: mjcf.RootElement, spec: RobotSpec) -> None:
-    """Edits a suite model so that attaching it to PlanarArena leaves its physics unchanged."""
+    """Edits a suite (or Gym) model so that attaching it to PlanarArena leaves its physics
+    unchanged."""
     root.model = spec.name  # "planar walker" -> "walker" (names are prefixed "<model>/")
     # <visual> children conflict with the arena's on attach.
     for child in list(root.visual.all_children()):
@@ -89,12 +190,32 @@ def _fix_suite_model(root: mjcf.RootElement, spec: RobotSpec) -> None:
     root.option.timestep = None
     root.statistic.center = None
     root.statistic.extent = None
-    if spec.total_mass is not None:
+    if spec.total_mass is not None and spec.kind == "gym":
+        # settotalmass would rescale the whole scene after attach (props included). Each body
+        # gets the inertial MuJoCo compiles for this model alone (mj_setTotalmass equals the
+        # compiler's settotalmass bit for bit), so masses and inertias are the Gym model's
+        # exactly (a density gives them to round-off, which chaos grows: tests/test_gym_robots).
+        root.compiler.settotalmass = None
+        root.compiler.inertiafromgeom = None  # (true would ignore explicit inertials)
+        for body_name, inertial in _total_mass_inertials(model_path(spec), spec.total_mass):
+            root.find("body", body_name).add("inertial", **inertial)
+    elif spec.total_mass is not None:
         # settotalmass would rescale the whole scene after attach (props included). A density
         # that gives the same masses (and inertias) for this model alone is equivalent.
         root.compiler.settotalmass = None
-        unscaled = _default_density_total_mass(spec.xml)
+        unscaled = _default_density_total_mass(model_path(spec))
         root.default.geom.density = 1000.0 * spec.total_mass / unscaled
+    if spec.kind == "gym":
+        # Gym's half_cheetah.xml sizes memory and a user field (no physics); they would
+        # otherwise be merged into the scene's <size>.
+        root.size.nstack = None
+        root.size.nuser_geom = None
+        # Gym's walker and hopper motors are unnamed: name them after their joints (the action
+        # spec and the motor-failure hook address actuators by name; names change no physics).
+        for actuator in root.find_all("actuator"):
+            if not actuator.name:
+                actuator.name = actuator.joint.name if hasattr(actuator.joint, "name") \
+                    else str(actuator.joint)
 
 
 class _SuiteRobotObservables(composer.Observables):
@@ -108,7 +229,8 @@ class _SuiteRobotObservables(composer.Observables):
 
 
 class SuiteRobot(composer.Entity):
-    """A dm_control.suite planar robot (cheetah, walker or hopper) as a composer Entity.
+    """A planar robot (cheetah, walker or hopper; dm_control.suite's or Gym's model, by
+    ``spec.kind``) as a composer Entity.
 
     Observations: ``qpos`` = all joint positions except the root x slide (the policy never sees
     how far it has gone, as in the official code), ``qvel`` = all joint velocities (clipped at
@@ -117,7 +239,7 @@ class SuiteRobot(composer.Entity):
 
     def _build(self, spec: RobotSpec):
         self._spec = spec
-        self._mjcf_root = mjcf.from_path(suite_xml_path(spec))
+        self._mjcf_root = mjcf.from_path(model_path(spec))
         _fix_suite_model(self._mjcf_root, spec)
         self._joints = tuple(self._mjcf_root.find_all("joint"))
         self._actuators = tuple(self._mjcf_root.find_all("actuator"))
@@ -189,6 +311,7 @@ class SuiteRobot(composer.Entity):
             "qvel_obs": np.asarray(dofadr, dtype=np.intp),
             "x_adr": int(physics.bind(root_x).qposadr),
             "pitch_adr": int(physics.bind(self.joint(self._spec.pitch)).qposadr),
+            "z_adr": int(physics.bind(self.joint(self._spec.root_z)).qposadr),
             "torso_id": int(physics.bind(self._torso).element_id),
             "qposadr": np.asarray(qposadr, dtype=np.intp),
             "dofadr": np.asarray(dofadr, dtype=np.intp),
@@ -235,6 +358,12 @@ class SuiteRobot(composer.Entity):
         c = self._cache
         return float(c["xpos"][c["torso_id"], 2])
 
+    def root_z(self) -> float:
+        """The root z slide's position: the torso's world z in the Gym models (their ``rootz``
+        has ``ref`` = the torso's height; the official health rules read ``qpos[1]``)."""
+        c = self._cache
+        return c["qpos"].item(c["z_adr"])
+
     def initialize_state(self, physics, random_state):
         """The official reset: qpos0 + U(+-n), qvel noise; limited hinges clipped into range.
 
@@ -254,7 +383,7 @@ class SuiteRobot(composer.Entity):
         else:
             qvel = np.zeros(nq)
         limited = c["limited"]
-        if limited.size:
+        if limited.size and spec.clip_initial_qpos:
             qpos[limited] = np.minimum(np.maximum(qpos[limited], c["range_lo"]), c["range_hi"])
         c["qpos"][c["qposadr"]] = qpos
         c["qvel"][c["dofadr"]] = qvel
