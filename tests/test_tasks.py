@@ -101,8 +101,8 @@ def test_load_errors_name_valid_choices(kwargs, match):
 
 def test_options_and_force_scale_override():
     assert tasks.options("nav2d") == {"backend": "fast"}
-    assert tasks.options("cheetah_goal", "force") == {"backend": "fast", "mode": "pulse",
-                                                       "scale": None}
+    assert tasks.options("cheetah_goal", "force") == {"backend": "fast", "robot": "dm",
+                                                       "mode": "pulse", "scale": None}
     assert tasks.options("nav2d", "wall") == {"backend": "fast", "layout": "center"}
     env = tasks.load("walker_velocity", perturbation="force", level=100, scale=1.0, seed=0)
     assert env.perturbation.force == -100.0 and env.perturbation.describe()["scale"] == 1.0
