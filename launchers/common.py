@@ -104,6 +104,15 @@ def apply_overrides(config, overrides: dict[str, str]):
         parts = key.split(".")
         for depth, part in enumerate(parts):
             valid = sorted(node.keys())
+            if depth == 1 and parts[0] == "env" and len(parts) == 2 and part not in valid:
+                # config.env holds extra tasks.load options: any option the task lists
+                # (e.g. --config.env.robot=gym) may be set, with the task's default's type
+                env_options = _task_options(config)
+                if part in env_options:
+                    with node.unlocked():
+                        node[part] = _parse_value(text, env_options[part], key)
+                    break
+                valid = sorted(set(valid) | set(env_options))
             if part not in valid:
                 where = "config." + ".".join(parts[:depth]) if depth else "config"
                 raise UserError(f"unknown config key config.{key}; valid keys of {where}: "
@@ -124,6 +133,17 @@ def apply_overrides(config, overrides: dict[str, str]):
                 if not hasattr(node, "keys"):
                     raise UserError(f"config.{'.'.join(parts[:depth + 1])} is not a group")
     return config
+
+
+def _task_options(config) -> dict:
+    """The tasks.load options of the config's task (``tasks.options``), without backend's
+    special role; {} where the task is unknown (its own check reports it)."""
+    import tasks
+
+    try:
+        return tasks.options(config.task)
+    except (ValueError, AttributeError, KeyError):
+        return {}
 
 
 def has_key(config, key: str) -> bool:

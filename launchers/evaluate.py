@@ -80,9 +80,11 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     workers = int(config.eval.workers if workers is None else workers)
     check_counts(n_select, n_report, workers)
     workers = workers or os.cpu_count() or 1
-    levels = [float(x) for x in tasks.levels(config.task, perturbation)]
+    robot = config.env.get("robot", "dm")  # the run's robot (tasks.load option)
+    levels = [float(x) for x in tasks.levels(config.task, perturbation, robot)]
     options = {**tasks.options(config.task, perturbation), **cond_options}
-    options.pop("backend")  # the run's config.env decides the backend
+    options.pop("backend")  # the run's config.env decides the backend (and the robot)
+    options.pop("robot", None)
     make_env = runs.eval_env_factory(config, perturbation, **cond_options)
     make_policy = functools.partial(runs.load_policy, workdir)
     # Loaded here first: an unreadable policy.pt is one clear error, not one per worker process.
