@@ -803,8 +803,14 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
         costs = passing_costs(runs, task, pert)
         eps = epsilon(runs, task) if costs is not None else None
         md.append(robustness_table(agg, task, pert, costs, eps))
-        stats = rliable_statistics(agg, reps=reps)
+        # rliable's bootstrap resamples runs: with one run in a group its CI is the point
+        # itself, so the statistics need two seeds per group (and cost ~20 s an estimate)
+        enough = min(len(a["seeds"]) for a in agg.values()) >= 2
+        stats = rliable_statistics(agg, reps=reps) if enough else None
         md.append(aggregate_tables(agg, task, pert, stats))
+        if not enough:
+            md.append("(rliable's IQM and probability of improvement are left out: they need "
+                      "at least two seeds per group.)\n")
         p = os.path.join(out, f"aggregate_{task}_{pert}.json")
         with open(p, "w") as f:
             json.dump(aggregate_json(agg, stats), f, indent=1)
