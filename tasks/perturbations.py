@@ -336,9 +336,10 @@ class ForcePerturbation(_WindowedPerturbation):
                 scale = float(scale)
             except (TypeError, ValueError):
                 scale = math.nan
-            if not math.isfinite(scale):
-                raise ValueError(f"force scale must be a finite number (or None for the "
-                                 f"calibrated {cal.scale}); got {scale!r}")
+            if not (math.isfinite(scale) and scale > 0):
+                # (the direction is the calibration's sign: a negative scale would flip it)
+                raise ValueError(f"force scale must be a positive finite number (or None for "
+                                 f"the calibrated {cal.scale}); got {scale!r}")
         self._scale = cal.scale if scale is None else scale
         self._apply_level(level)
         self._joint = task.robot.joint(cal.joint)

@@ -92,6 +92,8 @@ def test_registry_names_and_level_grids():
     (dict(name="nav2d", perturbation="wall", level=1, layout="zigzag"), "center"),
     (dict(name="nav2d", backend="gpu"), "valid backends: fast, composer"),
     (dict(name="hopper_velocity", perturbation="force", level=10, scale="big"), "finite"),
+    (dict(name="cheetah_goal", perturbation="force", level=100, scale=-1.0), "positive"),
+    (dict(name="cheetah_goal", perturbation="force", level=100, scale=0.0), "positive"),
 ])
 def test_load_errors_name_valid_choices(kwargs, match):
     name = kwargs.pop("name")
