@@ -13,33 +13,12 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 from dm_control import suite  # noqa: E402
+from timesteps import assert_same_timesteps, random_actions, rollout  # noqa: E402
 
 import tasks  # noqa: E402
 from tasks import perturbations  # noqa: E402
 
 LOCOMOTION = ("cheetah_goal", "walker_velocity", "hopper_velocity")
-
-
-def random_actions(env, n, seed=0):
-    spec = env.action_spec()
-    return np.random.RandomState(seed).uniform(spec.minimum, spec.maximum, (n, *spec.shape))
-
-
-def rollout(env, actions):
-    out = [env.reset()]
-    for a in actions:
-        out.append(env.step(a))
-    return out
-
-
-def assert_same_timesteps(a, b):
-    assert len(a) == len(b)
-    for i, (x, y) in enumerate(zip(a, b, strict=True)):
-        assert x.step_type == y.step_type, i
-        assert x.reward == y.reward and x.discount == y.discount, i
-        assert list(x.observation) == list(y.observation), i
-        for k in x.observation:
-            assert np.array_equal(x.observation[k], y.observation[k]), (i, k)
 
 
 def rootx(env):

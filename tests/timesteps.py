@@ -1,0 +1,25 @@
+"""Helpers shared by the task tests: random actions, rollouts, timestep-by-timestep equality."""
+
+import numpy as np
+
+
+def random_actions(env, n, seed=0):
+    spec = env.action_spec()
+    return np.random.RandomState(seed).uniform(spec.minimum, spec.maximum, (n, *spec.shape))
+
+
+def rollout(env, actions):
+    out = [env.reset()]
+    for a in actions:
+        out.append(env.step(a))
+    return out
+
+
+def assert_same_timesteps(a, b):
+    assert len(a) == len(b)
+    for i, (x, y) in enumerate(zip(a, b, strict=True)):
+        assert x.step_type == y.step_type, i
+        assert x.reward == y.reward and x.discount == y.discount, i
+        assert list(x.observation) == list(y.observation), i
+        for k in x.observation:
+            assert np.array_equal(x.observation[k], y.observation[k]), (i, k)
