@@ -5,7 +5,8 @@
    episode SMERL's gate judges (``runs.r_sac_record``; docs/protocol.md);
 2. train every method × seed (SMERL's threshold = R_SAC − ε, ε = eps_fraction·|R_SAC|), two runs
    side by side on two cores;
-3. evaluate every run on every perturbation of the task (few-shot selection, reference §4);
+3. evaluate every run on every evaluation condition of the task (the few-shot selection of the
+   official SMERL repository);
 4. record every latent of SMERL seed 0 on the training task and on one perturbed level;
 5. report: robustness curves, per-latent tables, sub-optimality figure, latent paths.
 

@@ -1,4 +1,4 @@
-"""The paper's few-shot evaluation protocol (official code, reference §4).
+"""The paper's few-shot evaluation protocol, as the official SMERL repository runs it.
 
 For every level of a perturbation grid:
 
