@@ -138,8 +138,6 @@ def main(argv):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.workdir:
         raise common.UserError("--workdir is required")
-    if common.CONFIG_OVERRIDES:
-        raise common.UserError("evaluate takes no --config overrides; use its flags")
     config = runs.load_run_config(FLAGS.workdir)
     check_counts(*(1 if v is None else v for v in (FLAGS.n_select, FLAGS.n_report)),
                  0 if FLAGS.workers is None else FLAGS.workers)

@@ -584,6 +584,19 @@ def _curves(ax, agg: dict, x=None) -> None:
                         color=line.get_color())
 
 
+def _save_curves(fig, ax, title: str, path: str, legend_size: int) -> str:
+    """The return axis, title and legend of a curves figure; writes and closes it."""
+    import matplotlib.pyplot as plt
+
+    ax.set_ylabel("episode return (selected latent)")
+    ax.set_title(title)
+    ax.legend(fontsize=legend_size)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
 def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path: str) -> str:
     """Figure 8 with the exact x axis: every method's reported return against the cost of
     passing each level (in ε where SMERL's ε is known), the ε-ball's edge (cost = ε) marked."""
@@ -599,13 +612,7 @@ def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path:
         ax.axvline(1.0, color="gray", linestyle="--", label="cost = ε (ε-ball edge)")
     ax.set_xlabel("exact cost of passing, R_M(π*_M) − R_M(π*_M′)"
                   + (" (units of ε)" if eps else ""))
-    ax.set_ylabel("episode return (selected latent)")
-    ax.set_title(f"{task} + {condition_label(perturbation)}")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_curves(fig, ax, f"{task} + {condition_label(perturbation)}", path, 7)
 
 
 def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
@@ -617,13 +624,7 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
     fig, ax = plt.subplots(figsize=(6, 4))
     _curves(ax, agg)
     ax.set_xlabel(condition_xlabel(perturbation))
-    ax.set_ylabel("episode return (selected latent)")
-    ax.set_title(f"{task} + {condition_label(perturbation)}")
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save_curves(fig, ax, f"{task} + {condition_label(perturbation)}", path, 8)
 
 
 def latent_table(run: dict, perturbation: str) -> str:
