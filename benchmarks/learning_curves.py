@@ -1,13 +1,15 @@
-"""fp32 vs bf16 learning curves: collect runs' episode returns into CSVs and plot them.
+"""Learning curves of runs side by side: fp32 against bf16, or one robot against another.
 
     python benchmarks/learning_curves.py --runs /tmp/curves --out results/curves \
         --figure docs/img/bf16_learning_curves.png
 
-Reads ``RUNS/{task}-{fp32,bf16}-s{seed}/metrics.csv`` (``launchers.train`` output), writes one
-CSV per run (``env_steps, task_return`` of every finished episode) to ``--out`` and one figure:
-per task, the mean over seeds of the episode return in bins of ``--bins`` env steps, with the
-seeds' range shaded. ``--from_csv`` plots the CSVs already in ``--out`` instead (``RUNS`` then
-only supplies each run's ``config.json``), e.g. the committed ones:
+Reads ``RUNS/{task}-{variant}-s{seed}/metrics.csv`` (``launchers.train`` output, or its gzipped
+``metrics.csv.gz`` as ``launchers.collect`` keeps it), where the variant is what the curves
+compare (``fp32``/``bf16``, ``dm``/``gym``), writes one CSV per run (``env_steps, task_return``
+of every finished episode) to ``--out`` and one figure: per task, the mean over seeds of the
+episode return in bins of ``--bins`` env steps, with the seeds' range shaded, and any
+``--reference`` returns as dashed lines. ``--from_csv`` plots the CSVs already in ``--out``
+instead (``RUNS`` then only supplies each run's ``config.json``), e.g. the committed ones:
 
     python benchmarks/learning_curves.py --from_csv --runs results/curves/runs \
         --out results/curves --figure docs/img/bf16_learning_curves.png
@@ -23,6 +25,7 @@ from __future__ import annotations
 import argparse
 import csv
 import glob
+import gzip
 import json
 import os
 import re
@@ -33,12 +36,15 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-PATTERN = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<prec>fp32|bf16)-s(?P<seed>\d+)$")
+PATTERN = re.compile(r"(?P<task>[a-z0-9_]+)-(?P<variant>[a-z0-9]+)-s(?P<seed>\d+)$")
+COLORS = {"fp32": "tab:blue", "bf16": "tab:orange", "dm": "tab:blue", "gym": "tab:red"}
 
 
 def read_run(path: str) -> np.ndarray:
     rows = []
-    with open(os.path.join(path, "metrics.csv")) as f:
+    plain = os.path.join(path, "metrics.csv")
+    with (open(plain, newline="") if os.path.exists(plain)
+          else gzip.open(plain + ".gz", "rt", newline="")) as f:
         for row in csv.DictReader(f):
             if row["row"] == "episode":
                 rows.append((float(row["env_steps"]), float(row["task_return"])))
@@ -79,29 +85,35 @@ def main() -> None:
     parser.add_argument("--symlog", default="nav2d", help="tasks plotted on a symlog y axis")
     parser.add_argument("--tail", default="nav2d=5000,cheetah_goal=2000",
                         help="summary: mean episode return over each run's last N env steps")
+    parser.add_argument("--reference", default="",
+                        help="task=return[,...]: dashed reference lines (e.g. published returns)")
+    parser.add_argument("--reference_label", default="reference")
     parser.add_argument("--from_csv", action="store_true",
                         help="plot the CSVs in --out (RUNS supplies only each run's config.json)")
     args = parser.parse_args()
     bins = {k: int(v) for k, v in (item.split("=") for item in args.bins.split(","))}
     tails = {k: int(v) for k, v in (item.split("=") for item in args.tail.split(","))}
+    references = {k: float(v) for k, v in (item.split("=") for item in args.reference.split(",")
+                                           if item)}
     runs: dict[str, dict[str, list[np.ndarray]]] = {}
     configs: dict[str, list[tuple[dict, np.ndarray]]] = {}
     os.makedirs(args.out, exist_ok=True)
     for path in sorted(glob.glob(os.path.join(args.runs, "*"))):
         m = PATTERN.match(os.path.basename(path))
-        name = f"{m['task']}_{m['prec']}_s{m['seed']}.csv" if m else ""
+        name = f"{m['task']}_{m['variant']}_s{m['seed']}.csv" if m else ""
         if args.from_csv:
             if not m or not os.path.exists(os.path.join(args.out, name)):
                 continue
             curve = np.loadtxt(os.path.join(args.out, name), delimiter=",",
                                skiprows=1).reshape(-1, 2)
         else:
-            if not m or not os.path.exists(os.path.join(path, "metrics.csv")):
+            if not m or not any(os.path.exists(os.path.join(path, f))
+                                for f in ("metrics.csv", "metrics.csv.gz")):
                 continue
             curve = read_run(path)
             np.savetxt(os.path.join(args.out, name), curve, delimiter=",",
                        header="env_steps,task_return", comments="", fmt=["%d", "%.6g"])
-        runs.setdefault(m["task"], {}).setdefault(m["prec"], []).append(curve)
+        runs.setdefault(m["task"], {}).setdefault(m["variant"], []).append(curve)
         with open(os.path.join(path, "config.json")) as f:
             configs.setdefault(m["task"], []).append((json.load(f), curve))
     task_names = sorted(runs)
@@ -111,18 +123,22 @@ def main() -> None:
         last = min(c[-1, 0] for curves in runs[task].values() for c in curves)
         width = bins.get(task, 1000)
         edges = np.arange(0, last + width, width)
-        for prec, color in (("fp32", "tab:blue"), ("bf16", "tab:orange")):
-            curves = runs[task].get(prec, [])
-            if not curves:
-                continue
+        order = sorted(runs[task], key=lambda v: (list(COLORS).index(v) if v in COLORS
+                                                  else len(COLORS), v))
+        for i, (variant, curves) in enumerate((v, runs[task][v]) for v in order):
+            color = COLORS.get(variant, f"C{i}")
             ys = np.array([binned(c, edges) for c in curves])
             x = 0.5 * (edges[:-1] + edges[1:])
-            ax.plot(x, np.nanmean(ys, 0), color=color, label=f"{prec} ({len(curves)} seeds)")
+            seeds = f"{len(curves)} seed{'s' if len(curves) > 1 else ''}"
+            ax.plot(x, np.nanmean(ys, 0), color=color, label=f"{variant} ({seeds})")
             ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), color=color, alpha=0.2)
             tail = tails.get(task, 2000)
             finals = [c[c[:, 0] > last - tail, 1].mean() for c in curves]
-            print(f"{task} {prec}: mean return over the last {tail} env steps per seed "
+            print(f"{task} {variant}: mean return over the last {tail} env steps per seed "
                   f"{np.round(finals, 2).tolist()}, mean {np.mean(finals):.2f}")
+        if task in references:
+            ax.axhline(references[task], color="0.3", linestyle="--",
+                       label=f"{args.reference_label}: {references[task]:g}")
         if task in args.symlog.split(","):
             ax.set_yscale("symlog", linthresh=10)
         label = gate_label(configs[task])
