@@ -5,37 +5,22 @@ Public API (docs/interfaces.md, docs/tasks.md):
 - ``load(name, *, perturbation=None, level=0.0, seed=None, **options) -> dm_env.Environment``
 - ``TASKS``, ``PERTURBATIONS[name]``, ``levels(name, perturbation, robot="dm")``,
   ``options(name, pert)``; the locomotion tasks' ``robot`` option (``"dm"`` | ``"gym"``)
+- ``spec(name)``: the task's ``TaskSpec`` (tasks/specs.py): its episode length, robots (their
+  facts: ``RobotFacts``, tasks/robots.py), level grids, perturbation anchors and plot geometry;
 - building blocks for other code: the task classes, robots, the ``Perturbation`` hook base
   class and the two environment backends;
 - the RARL adversary (tasks/adversary.py): ``load(..., adversary=bound)`` or
   ``attach_adversary(env, bound)`` installs an ``AdversaryHook`` as ``env.adversary``.
 """
 
-from tasks.adversary import (
-    ADVERSARY_AXES,
-    ADVERSARY_BODIES,
-    GYM_ADVERSARY_BODIES,
-    ROBOT_ADVERSARY_BODIES,
-    AdversaryHook,
-)
+from tasks.adversary import AdversaryHook
 from tasks.adversary import attach as attach_adversary
 from tasks.environment import ComposerEnvironment, FastEnvironment
 from tasks.locomotion import CheetahGoal, HopperVelocity, LocomotionVelocity, WalkerVelocity
 from tasks.navigation import Nav2D
 from tasks.perturbations import (
     BARRIER_SIDES,
-    FORCE_CALIBRATION,
     FORCE_MODES,
-    GYM_FORCE_CALIBRATION,
-    GYM_LEVELS,
-    GYM_MOTOR_FAILURE_ACTUATORS,
-    LEVELS,
-    MOTOR_FAILURE_ACTUATORS,
-    OBSTACLE_SIZE_SCALE,
-    OBSTACLE_X,
-    ROBOT_FORCE_CALIBRATION,
-    ROBOT_LEVELS,
-    ROBOT_MOTOR_FAILURE_ACTUATORS,
     WALL_LAYOUTS,
     BarrierPerturbation,
     ForcePerturbation,
@@ -48,49 +33,46 @@ from tasks.registry import (
     BACKENDS,
     PERTURBATIONS,
     ROBOT_TASKS,
+    SPECS,
     TASKS,
     levels,
     load,
     options,
     reference_returns,
+    spec,
 )
 from tasks.robots import (
     GYM_ROBOTS,
+    POINT,
     ROBOT_KINDS,
     ROBOTS,
     ROBOTS_BY_KIND,
+    AdversarySpec,
+    ForceCalibration,
     PointRobot,
+    RobotFacts,
     RobotSpec,
     SuiteRobot,
 )
+from tasks.specs import BarrierGeometry, ObstacleAnchor, TaskSpec
 
 __all__ = [
-    "ADVERSARY_AXES",
     "BARRIER_SIDES",
-    "ADVERSARY_BODIES",
     "AdversaryHook",
+    "AdversarySpec",
+    "BarrierGeometry",
     "BarrierPerturbation",
     "BACKENDS",
-    "FORCE_CALIBRATION",
     "FORCE_MODES",
-    "GYM_ADVERSARY_BODIES",
-    "GYM_FORCE_CALIBRATION",
-    "GYM_LEVELS",
-    "GYM_MOTOR_FAILURE_ACTUATORS",
+    "ForceCalibration",
     "GYM_ROBOTS",
-    "LEVELS",
-    "MOTOR_FAILURE_ACTUATORS",
-    "OBSTACLE_SIZE_SCALE",
-    "OBSTACLE_X",
     "PERTURBATIONS",
+    "POINT",
     "ROBOTS",
     "ROBOTS_BY_KIND",
-    "ROBOT_ADVERSARY_BODIES",
-    "ROBOT_FORCE_CALIBRATION",
     "ROBOT_KINDS",
-    "ROBOT_LEVELS",
-    "ROBOT_MOTOR_FAILURE_ACTUATORS",
     "ROBOT_TASKS",
+    "SPECS",
     "TASKS",
     "WALL_LAYOUTS",
     "CheetahGoal",
@@ -101,11 +83,14 @@ __all__ = [
     "LocomotionVelocity",
     "MotorPerturbation",
     "Nav2D",
+    "ObstacleAnchor",
     "ObstaclePerturbation",
     "Perturbation",
     "PointRobot",
+    "RobotFacts",
     "RobotSpec",
     "SuiteRobot",
+    "TaskSpec",
     "WalkerVelocity",
     "WallPerturbation",
     "attach_adversary",
@@ -113,4 +98,5 @@ __all__ = [
     "load",
     "options",
     "reference_returns",
+    "spec",
 ]

@@ -12,8 +12,9 @@ motion on each of a few bodies, written into MuJoCo's external body forces
 | hopper_velocity | torso, foot | x, z | (4,) |
 | nav2d | point | x, y (the point's plane) | (2,) |
 
-The Gym robots (``robot="gym"``) have the same bodies under Gym's names
-(``GYM_ADVERSARY_BODIES``: the walker's feet are ``foot`` and ``foot_left``).
+The bodies, axes and bound are the robot's (``task.robot.spec.adversary``, tasks/robots.py), so
+they travel with the robot: the Gym robots (``robot="gym"``) have the same bodies under Gym's
+names (the walker's feet are ``foot`` and ``foot_left``).
 
 The adversary's action reaches physics **only** through this hook::
 
@@ -40,34 +41,16 @@ import math
 import numpy as np
 from dm_env import specs
 
-from tasks.perturbations import Perturbation, robot_kind
+from tasks.perturbations import Perturbation
 
-#: bodies the adversary pushes, per task (dm body names; the first is the torso)
-ADVERSARY_BODIES = {
-    "cheetah_goal": ("torso", "bfoot", "ffoot"),
-    "walker_velocity": ("torso", "right_foot", "left_foot"),
-    "hopper_velocity": ("torso", "foot"),
-    "nav2d": ("point",),
-}
-#: the same bodies on the Gym robots (Gym's body names)
-GYM_ADVERSARY_BODIES = {
-    "cheetah_goal": ("torso", "bfoot", "ffoot"),
-    "walker_velocity": ("torso", "foot", "foot_left"),
-    "hopper_velocity": ("torso", "foot"),
-}
-ROBOT_ADVERSARY_BODIES = {"dm": ADVERSARY_BODIES, "gym": GYM_ADVERSARY_BODIES}
-#: world axes of the 2D force, per task: the plane of motion
-ADVERSARY_AXES = {
-    "cheetah_goal": ("x", "z"),
-    "walker_velocity": ("x", "z"),
-    "hopper_velocity": ("x", "z"),
-    "nav2d": ("x", "y"),
-}
 _AXIS_COLUMN = {"x": 0, "y": 1, "z": 2}  # columns of an xfrc_applied row (force, then torque)
 
 
 class AdversaryHook(Perturbation):
-    """Bounded 2D forces on the torso and feet, set per step by whoever drives the adversary."""
+    """Bounded 2D forces on the torso and feet, set per step by whoever drives the adversary.
+
+    The bodies and axes are the robot's ``spec.adversary``; ``bound`` is the hook's option (the
+    RARL presets pass the robot's ``spec.adversary.bound``, launchers/configs.py)."""
 
     name = "adversary"
 
@@ -80,12 +63,12 @@ class AdversaryHook(Perturbation):
             raise ValueError(f"adversary bound must be a finite force >= 0 (N); got {bound!r}")
         super().__init__(task, bound)
         name = task.task_name
-        bodies = ROBOT_ADVERSARY_BODIES[robot_kind(task)]
-        if name not in bodies:
-            raise ValueError(f"no adversary bodies for task {name!r}; valid tasks: "
-                             f"{', '.join(bodies)}")
-        self._body_names = bodies[name]
-        self._axes = ADVERSARY_AXES[name]
+        facts = getattr(getattr(task.robot, "spec", None), "adversary", None)
+        if facts is None:
+            raise ValueError(f"task {name!r}: its robot has no adversary bodies "
+                             "(RobotFacts.adversary, tasks/robots.py)")
+        self._body_names = facts.bodies
+        self._axes = facts.axes
         root = task.robot.mjcf_model
         self._bodies = []
         for body_name in self._body_names:

@@ -67,6 +67,12 @@ class SmerlTask(composer.Task):
         return self._robot
 
     @property
+    def spec(self):
+        """The task's ``TaskSpec`` (tasks/specs.py): its episode length, robots, level grids and
+        the anchors the perturbations read. Each task class returns its module's spec."""
+        raise NotImplementedError(f"{type(self).__name__} has no TaskSpec")
+
+    @property
     def max_episode_steps(self) -> int:
         return self._max_episode_steps
 

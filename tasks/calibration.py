@@ -32,8 +32,12 @@ and after 3 s of zero control (fallen), and the task's ``healthy()`` in both sta
 Robot sizes and differences. Each robot's hip height above its foot sole (the lowest point of
 the foot's geoms) at the standing reset pose (qpos0, limited joints clipped into range, forward
 kinematics), in this package's dm model and in the Gym model, and their ratio: the factor that
-scales the hopper obstacle grid (``perturbations.OBSTACLE_SIZE_SCALE``). Also each model's
+scales the hopper obstacle grid (the task's ``spec.obstacle.size_scale``). Also each model's
 physics timestep, integrator, total mass, actuators and gears, for docs/tasks.md.
+
+Each dm robot names what it is measured against (tasks/robots.py): its ``calibration_model``
+(the Gym model, run with that spec's frame skip) and both robots' ``standing_leg`` (hip joint,
+foot body) for the sizes; its ``force`` is the calibration checked here.
 """
 
 from __future__ import annotations
@@ -48,11 +52,6 @@ import numpy as np
 import tasks
 from tasks import perturbations
 
-GYM_MODELS = {
-    "cheetah_goal": ("half_cheetah.xml", 5),
-    "walker_velocity": ("walker2d.xml", 5),
-    "hopper_velocity": ("hopper.xml", 5),
-}
 GYM_DOF = 4  # the official code writes force[4]
 FIT_LEVELS = 5  # the scale is fitted on the lowest 5 levels of the grid (see module doc)
 
@@ -102,30 +101,28 @@ def _joint_change(model, dof: int, root_z_adr: int, frame_skip: int, force: floa
     return angles[1] - angles[0]
 
 
+def _robot(name: str):
+    """The dm robot of task ``name`` (its spec: force calibration, landmarks, Gym model)."""
+    return tasks.spec(name).robot("dm")
+
+
 def _gym_model(name: str):
-    xml, frame_skip = GYM_MODELS[name]
-    model = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), xml))
+    gym = _robot(name).calibration_model
+    model = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), gym.xml))
     rootz = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "rootz")]
-    return model, GYM_DOF, int(rootz), frame_skip
+    return model, GYM_DOF, int(rootz), gym.substeps
 
 
 def _dm_model(name: str):
     env = tasks.load(name, seed=0)
     physics = env.physics
     robot = env.task.robot
-    cal = perturbations.FORCE_CALIBRATION[name]
+    cal = robot.spec.force
     dof = int(physics.bind(robot.joint(cal.joint)).dofadr)
     rootz = int(physics.bind(robot.joint(robot.spec.root_z)).qposadr)
     return physics.model.ptr, dof, rootz, robot.spec.substeps
 
 
-#: per task: (dm hip joint, dm foot body, Gym hip joint, Gym foot body): the standing leg
-#: (walker: the right one; cheetah: the back one)
-SIZE_LANDMARKS = {
-    "cheetah_goal": ("bthigh", "bfoot", "bthigh", "bfoot"),
-    "walker_velocity": ("right_hip", "right_foot", "thigh_joint", "foot"),
-    "hopper_velocity": ("hip", "foot", "thigh_joint", "foot"),
-}
 _INTEGRATORS = {0: "Euler", 1: "RK4", 2: "implicit", 3: "implicitfast"}
 
 
@@ -194,22 +191,23 @@ def _model_summary(model, prefix: str, hip: str, foot: str, substeps: int,
 
 def robot_sizes(name: str) -> dict:
     """The dm and Gym models of a task's robot side by side, and their hip-height ratio."""
-    dm_hip, dm_foot, gym_hip, gym_foot = SIZE_LANDMARKS[name]
+    dm_hip, dm_foot = _robot(name).standing_leg
+    gym_spec = _robot(name).calibration_model
+    gym_hip, gym_foot = gym_spec.standing_leg
     env = tasks.load(name, seed=0)
     robot = env.task.robot
     dm = _model_summary(env.physics.model.ptr, robot.spec.name + "/", dm_hip, dm_foot,
                         robot.spec.substeps)
-    xml, frame_skip = GYM_MODELS[name]
-    gm = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), xml))
-    gym = _model_summary(gm, "", gym_hip, gym_foot, frame_skip)
+    gm = mujoco.MjModel.from_xml_path(os.path.join(_gym_assets_dir(), gym_spec.xml))
+    gym = _model_summary(gm, "", gym_hip, gym_foot, gym_spec.substeps)
     return {"task": name, "dm": dm, "gym": gym, "ratio": dm["hip_height"] / gym["hip_height"],
-            "configured_scale": perturbations.OBSTACLE_SIZE_SCALE[name]}
+            "configured_scale": tasks.spec(name).obstacle.size_scale["dm"]}
 
 
 def calibrate(name: str, protocol: str = "air") -> dict:
     """Gym and dm angle changes over the level grid; the fitted scale (see module doc)."""
     grid = tasks.levels(name, "force")
-    cal = perturbations.FORCE_CALIBRATION[name]
+    cal = _robot(name).force
     gm, gdof, grz, gskip = _gym_model(name)
     dm_model, ddof, drz, dskip = _dm_model(name)
     gym = np.array([_joint_change(gm, gdof, grz, gskip, -lv, protocol) for lv in grid])

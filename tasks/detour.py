@@ -223,14 +223,16 @@ def barrier_table(levels=None, side: str = "+") -> dict:
     as stored in tasks/perturbations.py (``BARRIER_PASSING_RETURN``)."""
     from tasks import navigation, perturbations
 
+    geometry = navigation.NAV2D.barrier
     if levels is None:
-        levels = perturbations.LEVELS[("nav2d", "barrier")]
+        levels = navigation.NAV2D.grid("barrier")
     kw = dict(start=navigation.START, goal=navigation.GOAL, goal_radius=navigation.GOAL_RADIUS,
               radius=navigation.POINT_RADIUS, bound=navigation.BOUND)
     free = best_return([], **kw)
     rows = {}
     for level in levels:
-        box = perturbations.barrier_box(float(level), side, navigation.START, navigation.GOAL)
+        box = perturbations.barrier_box(float(level), side, navigation.START, navigation.GOAL,
+                                        geometry)
         rows[round(float(level), 6)] = best_return([box], **kw)
     return {"train_optimum": free.best_return, "passing": rows}
 

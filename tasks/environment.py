@@ -117,7 +117,7 @@ class _Extras:
         if self.perturbation is None:
             raise ValueError(f"this {self.task_name} environment has no perturbation, so it has "
                              "no level to set")
-        level = _perturbations.check_level(self.task_name, self.perturbation.name, level,
+        level = _perturbations.check_level(self._task.spec, self.perturbation.name, level,
                                            _perturbations.robot_kind(self._task))
         self.perturbation.set_level(self._physics, level)
         self._reset_next_step = True

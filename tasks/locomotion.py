@@ -32,6 +32,9 @@ from tasks.arenas import SUITE_FLOOR_FRICTION, PlanarArena
 from tasks.base import SmerlTask
 from tasks.robots import (
     CHEETAH,
+    GYM_CHEETAH,
+    GYM_HOPPER,
+    GYM_WALKER,
     HOPPER,
     ROBOT_KINDS,
     ROBOTS_BY_KIND,
@@ -40,6 +43,7 @@ from tasks.robots import (
     SuiteRobot,
     gym_floor_contact,
 )
+from tasks.specs import ObstacleAnchor, TaskSpec, grid
 
 # Standing torso heights used to scale the hopper threshold (torso body frame, world z).
 GYM_HOPPER_STANDING_Z = 1.25
@@ -101,11 +105,16 @@ class CheetahGoal(_SuiteRobotTask):
     task_name = "cheetah_goal"
 
     def __init__(self, goal: float = 3.0, goal_radius: float = 0.5,
-                 max_episode_steps: int = 500, robot: str = "dm"):
+                 max_episode_steps: int | None = None, robot: str = "dm"):
         super().__init__(CHEETAH if robot == "dm" else robot_spec("cheetah", robot),
-                         max_episode_steps)
+                         CHEETAH_GOAL.episode_steps if max_episode_steps is None
+                         else max_episode_steps)
         self._goal = float(goal)
         self._goal_radius = float(goal_radius)
+
+    @property
+    def spec(self) -> TaskSpec:
+        return CHEETAH_GOAL
 
     @property
     def goal(self) -> float:
@@ -120,7 +129,7 @@ class LocomotionVelocity(_SuiteRobotTask):
     """Run forward: reward min(v_x, 5) + 1 - 1e-3 |ctrl|^2, terminate when unhealthy."""
 
     def __init__(self, spec: RobotSpec, *, z_range: tuple[float, float], max_pitch: float,
-                 state_bound: float | None, max_episode_steps: int = 200,
+                 state_bound: float | None, max_episode_steps: int,
                  max_velocity: float = 5.0, alive_bonus: float = 1.0, ctrl_cost: float = 1e-3):
         super().__init__(spec, max_episode_steps)
         self.task_name = f"{spec.name}_velocity"
@@ -170,17 +179,65 @@ class LocomotionVelocity(_SuiteRobotTask):
 class WalkerVelocity(LocomotionVelocity):
     task_name = "walker_velocity"
 
-    def __init__(self, max_episode_steps: int = 200, robot: str = "dm"):
+    def __init__(self, max_episode_steps: int | None = None, robot: str = "dm"):
         spec = WALKER if robot == "dm" else robot_spec("walker", robot)
+        if max_episode_steps is None:
+            max_episode_steps = WALKER_VELOCITY.episode_steps
         super().__init__(spec, z_range=(0.8, 2.0), max_pitch=1.0, state_bound=None,
                          max_episode_steps=max_episode_steps)
+
+    @property
+    def spec(self) -> TaskSpec:
+        return WALKER_VELOCITY
 
 
 class HopperVelocity(LocomotionVelocity):
     task_name = "hopper_velocity"
 
-    def __init__(self, max_episode_steps: int = 200, robot: str = "dm"):
+    def __init__(self, max_episode_steps: int | None = None, robot: str = "dm"):
         spec = HOPPER if robot == "dm" else robot_spec("hopper", robot)
         min_z = HOPPER_MIN_Z if spec.kind == "dm" else GYM_HOPPER_MIN_Z
+        if max_episode_steps is None:
+            max_episode_steps = HOPPER_VELOCITY.episode_steps
         super().__init__(spec, z_range=(min_z, math.inf), max_pitch=0.2,
                          state_bound=100.0, max_episode_steps=max_episode_steps)
+
+    @property
+    def spec(self) -> TaskSpec:
+        return HOPPER_VELOCITY
+
+
+# --------------------------------------------------------------------------------------------
+# Specs: episode lengths, robots, the paper's level grids and the obstacle's anchor
+# --------------------------------------------------------------------------------------------
+
+#: the paper's force (N) and motor-failure (steps) grids of the velocity tasks
+_VELOCITY_FORCE = grid(10.0, 190.0, 10.0)
+_MOTOR = grid(10.0, 100.0, 10.0)
+#: the obstacle heights are the paper's times the robot's size against Gym's (``size_scale``):
+#: the hip's height above the foot sole at the standing reset pose, dm / Gym (``python -m
+#: tasks.calibration``): hopper 0.7036 / 1.0100 m = 0.697; walker 1.0000 / 1.0100 = 0.990 and
+#: cheetah 0.6238 / 0.6236 = 1.000 are the same size within a grid step, so their grids are the
+#: paper's. The Gym robots take the paper's heights unscaled (the models they were made for).
+_SAME_SIZE = {"dm": 1.0, "gym": 1.0}
+
+CHEETAH_GOAL = TaskSpec(
+    name="cheetah_goal", task_class=CheetahGoal, episode_steps=500,
+    robots={"dm": CHEETAH, "gym": GYM_CHEETAH},
+    levels={"obstacle": grid(0.0, 0.55, 0.05), "force": grid(100.0, 1900.0, 100.0),
+            "motor": _MOTOR},
+    obstacle=ObstacleAnchor(x=0.001, size_scale=_SAME_SIZE),  # the official wall position
+)
+WALKER_VELOCITY = TaskSpec(
+    name="walker_velocity", task_class=WalkerVelocity, episode_steps=200,
+    robots={"dm": WALKER, "gym": GYM_WALKER},
+    levels={"obstacle": grid(0.0, 0.575, 0.025), "force": _VELOCITY_FORCE, "motor": _MOTOR},
+    obstacle=ObstacleAnchor(x=2.5, size_scale=_SAME_SIZE),
+)
+HOPPER_VELOCITY = TaskSpec(
+    name="hopper_velocity", task_class=HopperVelocity, episode_steps=200,
+    robots={"dm": HOPPER, "gym": GYM_HOPPER},
+    levels={"obstacle": grid(0.0, 0.575, 0.025), "force": _VELOCITY_FORCE, "motor": _MOTOR},
+    obstacle=ObstacleAnchor(x=2.5, size_scale={"dm": 0.697, "gym": 1.0}),
+)
+SPECS = (CHEETAH_GOAL, WALKER_VELOCITY, HOPPER_VELOCITY)

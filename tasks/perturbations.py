@@ -22,7 +22,6 @@ Windows use the task's 1-based control step index (tasks/base.py): ``is_active(s
 
 from __future__ import annotations
 
-import dataclasses
 import math
 
 import mujoco
@@ -32,46 +31,8 @@ from dm_control import composer, mjcf
 from tasks import detour
 
 # --------------------------------------------------------------------------------------------
-# Level grids (the paper's; wall: the nav2d wall half-length)
+# Levels and windows (the level grids are the task's: TaskSpec.levels, TaskSpec.grid)
 # --------------------------------------------------------------------------------------------
-
-
-def _grid(start, stop, step):
-    n = int(round((stop - start) / step)) + 1
-    return np.round(start + step * np.arange(n), 6)
-
-
-#: obstacle heights are the paper's times the robot's size against Gym's: the hip's height
-#: above the foot sole at the standing reset pose, dm / Gym (``python -m tasks.calibration``):
-#: hopper 0.7036 / 1.0100 m = 0.697; walker 1.0000 / 1.0100 = 0.990 and cheetah 0.6238 / 0.6236
-#: = 1.000 are the same size within a grid step, so their grids are the paper's.
-OBSTACLE_SIZE_SCALE = {"cheetah_goal": 1.0, "walker_velocity": 1.0, "hopper_velocity": 0.697}
-
-LEVELS = {
-    ("cheetah_goal", "obstacle"): _grid(0.0, 0.55, 0.05),
-    ("walker_velocity", "obstacle"): _grid(0.0, 0.575, 0.025),
-    ("hopper_velocity", "obstacle"): np.round(
-        OBSTACLE_SIZE_SCALE["hopper_velocity"] * _grid(0.0, 0.575, 0.025), 6),
-    ("cheetah_goal", "force"): _grid(100.0, 1900.0, 100.0),
-    ("walker_velocity", "force"): _grid(10.0, 190.0, 10.0),
-    ("hopper_velocity", "force"): _grid(10.0, 190.0, 10.0),
-    ("cheetah_goal", "motor"): _grid(10.0, 100.0, 10.0),
-    ("walker_velocity", "motor"): _grid(10.0, 100.0, 10.0),
-    ("hopper_velocity", "motor"): _grid(10.0, 100.0, 10.0),
-    ("nav2d", "wall"): _grid(0.0, 3.0, 0.25),
-    # D from -0.25 (the tip just touches the straight path's swept disc: passing is free) to
-    # 0.30 in 2.5 cm steps; the cost of passing grows from 0 to about 4 ε (docs/tasks.md).
-    ("nav2d", "barrier"): _grid(-0.25, 0.30, 0.025),
-}
-
-#: the level grids of the Gym robots (``robot="gym"``): the paper's, unscaled (the models the
-#: paper's grids were made for)
-GYM_LEVELS = {key: (_grid(0.0, 0.575, 0.025) if key == ("hopper_velocity", "obstacle")
-                    else grid.copy())
-              for key, grid in LEVELS.items() if key[0] != "nav2d"}
-#: ``ROBOT_LEVELS[robot][(task, perturbation)]``
-ROBOT_LEVELS = {"dm": LEVELS, "gym": GYM_LEVELS}
-GYM_OBSTACLE_SIZE_SCALE = {"cheetah_goal": 1.0, "walker_velocity": 1.0, "hopper_velocity": 1.0}
 
 
 def robot_kind(task) -> str:
@@ -91,15 +52,16 @@ def parse_level(level) -> float:
         raise ValueError(f"level must be a number; got {level!r}") from None
 
 
-def check_level(task_name: str, perturbation: str, level, robot: str = "dm") -> float:
-    """``level`` as a float inside the range of the (task, perturbation) grid of ``robot``'s
-    level grids, else ValueError (values between grid points are allowed)."""
+def check_level(spec, perturbation: str, level, robot: str = "dm") -> float:
+    """``level`` as a float inside the range of the task's (``spec``, a TaskSpec) grid of
+    ``perturbation`` on the ``robot`` kind, else ValueError (values between grid points are
+    allowed)."""
     level = parse_level(level)
-    grid = ROBOT_LEVELS[robot][(task_name, perturbation)]
+    grid = spec.grid(perturbation, robot)
     lo, hi = float(grid[0]), float(grid[-1])
     if not (math.isfinite(level) and lo - 1e-9 <= level <= hi + 1e-9):
         raise ValueError(
-            f"level {level} is outside the range [{lo:g}, {hi:g}] of {task_name}/{perturbation}"
+            f"level {level} is outside the range [{lo:g}, {hi:g}] of {spec.name}/{perturbation}"
             f"; grid: {grid.tolist()}")
     return level
 
@@ -110,6 +72,11 @@ class Perturbation:
     name = ""
     #: options accepted by tasks.load for this perturbation, with their defaults
     OPTIONS: dict = {}
+    #: the TaskSpec fields (``TASK_FACTS``) and the robot facts (``ROBOT_FACTS``, of every robot
+    #: kind of the task) this perturbation reads: a task spec that lists the perturbation
+    #: without them is refused when it is defined (tasks/specs.py)
+    TASK_FACTS: tuple[str, ...] = ()
+    ROBOT_FACTS: tuple[str, ...] = ()
     #: whether ``set_level`` can change the level of a built environment (the level does not
     #: shape the compiled model)
     level_settable = False
@@ -176,8 +143,6 @@ class _WindowedPerturbation(Perturbation):
 # Obstacle
 # --------------------------------------------------------------------------------------------
 
-#: wall centre x (world) per task: the official positions
-OBSTACLE_X = {"cheetah_goal": 0.001, "walker_velocity": 2.5, "hopper_velocity": 2.5}
 OBSTACLE_HALF_SIZE = (0.01, 0.4)  # 2 cm thick along x, 80 cm wide
 OBSTACLE_TALL = 1.0  # the compiled box is 1 m tall; its top is moved to h
 OBSTACLE_BELOW = 0.01  # h = 0: the top sits this far below the floor (flush still touches)
@@ -252,12 +217,15 @@ class BoxObstacle(composer.Entity):
 
 
 class ObstaclePerturbation(Perturbation):
+    """The box at the task's ``spec.obstacle.x`` (for either robot), ``level`` m high."""
+
     name = "obstacle"
+    TASK_FACTS = ("obstacle",)
     level_settable = True  # the box is moved at run time; the model is not recompiled
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
-        self._x = OBSTACLE_X[task.task_name]  # the official x, for either robot
+        self._x = task.spec.obstacle.x
         below = GYM_OBSTACLE_BELOW if robot_kind(task) == "gym" else OBSTACLE_BELOW
         self._prop = BoxObstacle(x=self._x, height=self._level, below=below)
         task.arena.attach(self._prop)
@@ -291,37 +259,15 @@ class ObstaclePerturbation(Perturbation):
 # --------------------------------------------------------------------------------------------
 
 
-@dataclasses.dataclass(frozen=True)
-class ForceCalibration:
-    """level (the paper's force magnitude) -> generalised force sign * scale * level on joint."""
-
-    joint: str  # the dm joint that matches the official code's dof 4
-    sign: float
-    scale: float
-    official_joint: str
-
-
-#: measured with ``python -m tasks.calibration`` (table and method: docs/tasks.md)
-FORCE_CALIBRATION = {
-    "cheetah_goal": ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
-    "walker_velocity": ForceCalibration("right_knee", -1.0, 0.6, "leg_joint (dof 4)"),
-    "hopper_velocity": ForceCalibration("knee", 1.0, 0.2, "leg_joint (dof 4)"),
-}
-
-#: the Gym robots: the official joint (dof 4 of the Gym models) and force (-level), unscaled
-GYM_FORCE_CALIBRATION = {
-    "cheetah_goal": ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
-    "walker_velocity": ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
-    "hopper_velocity": ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
-}
-ROBOT_FORCE_CALIBRATION = {"dm": FORCE_CALIBRATION, "gym": GYM_FORCE_CALIBRATION}
-
 FORCE_MODES = ("pulse", "sustained")
 
 
 class ForcePerturbation(_WindowedPerturbation):
+    """The robot's calibrated push (``task.robot.spec.force``: joint, sign, scale)."""
+
     name = "force"
     OPTIONS = {"mode": "pulse", "scale": None}
+    ROBOT_FACTS = ("force",)
     level_settable = True  # the level only sets the applied force
 
     def __init__(self, task, level: float, mode: str = "pulse", scale: float | None = None):
@@ -329,7 +275,9 @@ class ForcePerturbation(_WindowedPerturbation):
         if mode not in FORCE_MODES:
             raise ValueError(f"force mode must be one of {FORCE_MODES}; got {mode!r}")
         self._mode = mode
-        cal = ROBOT_FORCE_CALIBRATION[robot_kind(task)][task.task_name]
+        cal = task.robot.spec.force
+        if cal is None:
+            raise ValueError(f"the {task.robot.spec.name} robot has no force calibration")
         self._calibration = cal
         if scale is not None:
             try:
@@ -401,35 +349,18 @@ class ForcePerturbation(_WindowedPerturbation):
 # Motor failure
 # --------------------------------------------------------------------------------------------
 
-#: the zeroed actuators, by dm actuator name, leaving each robot what the official code leaves
-#: it: cheetah bfoot and fthigh; walker the right ankle and the left leg; hopper only its foot
-#: (official: thigh and knee zeroed of thigh, knee, foot; the dm hopper's extra waist motor is
-#: zeroed too, so the ankle is all it keeps)
-MOTOR_FAILURE_ACTUATORS = {
-    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5], as official
-    "walker_velocity": ("right_hip", "right_knee"),  # [0, 1], as official
-    "hopper_velocity": ("waist", "hip", "knee"),  # [0, 1, 2]: the ankle (foot) remains
-}
-
-
-#: the Gym robots: the official indices (cheetah 0, 1, 4, 5; walker and hopper 0, 1), by the
-#: Gym actuator names (walker and hopper motors are named after their joints, tasks/robots.py)
-GYM_MOTOR_FAILURE_ACTUATORS = {
-    "cheetah_goal": ("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5]
-    "walker_velocity": ("thigh_joint", "leg_joint"),  # [0, 1]: right thigh and knee
-    "hopper_velocity": ("thigh_joint", "leg_joint"),  # [0, 1]: the foot remains
-}
-ROBOT_MOTOR_FAILURE_ACTUATORS = {"dm": MOTOR_FAILURE_ACTUATORS,
-                                 "gym": GYM_MOTOR_FAILURE_ACTUATORS}
-
-
 class MotorPerturbation(_WindowedPerturbation):
+    """Zeroes the robot's ``task.robot.spec.motor_failure`` actuators."""
+
     name = "motor"
+    ROBOT_FACTS = ("motor_failure",)
     level_settable = True  # the level only sets the window's length
 
     def __init__(self, task, level: float):
         super().__init__(task, level)
-        names = ROBOT_MOTOR_FAILURE_ACTUATORS[robot_kind(task)][task.task_name]
+        names = task.robot.spec.motor_failure
+        if not names:
+            raise ValueError(f"the {task.robot.spec.name} robot has no motor-failure actuators")
         self._names = names
         self._index = np.asarray([task.robot.actuator_index(n) for n in names], np.intp)
         self._apply_level(level)
@@ -476,20 +407,11 @@ class MotorPerturbation(_WindowedPerturbation):
 # --------------------------------------------------------------------------------------------
 
 WALL_LAYOUTS = ("center", "offset", "u")
-#: Wall and barrier half-thickness. A wall is solid when no physics substep can carry the
-#: point's centre past the wall's mid-plane: MuJoCo then pushes the point back out on the side
-#: it came from, else *through* the wall. One substep moves the point by at most
-#: ``sqrt(2) / SUBSTEPS`` = 0.283 m (the action is a per-control-step displacement in [-1, 1]^2,
-#: tasks/navigation.py), and contact starts once the sphere (radius 0.25) touches the face, so
-#: radius + half-thickness must exceed 0.283 m: 0.25 + 0.1 = 0.35 m leaves a 24% margin
-#: (tests/test_tasks.py sweeps approach phases and speeds against every level).
-WALL_HALF_THICKNESS = 0.1
-WALL_HALF_HEIGHT = 0.5
-#: The barrier: a straight box perpendicular to the start-goal line through the path's midpoint,
-#: standing on one side of the line (``side``) and reaching across it by the level D (m; D < 0:
-#: its tip stops short of the line). It is this long, so its far end lies beyond the arena: the
-#: only way past is round its tip.
-BARRIER_LENGTH = 4.0
+#: The barrier (geometry: the task's ``spec.barrier``, a ``BarrierGeometry``): a straight box
+#: perpendicular to the start-goal line through the path's midpoint, standing on one side of the
+#: line (``side``) and reaching across it by the level D (m; D < 0: its tip stops short of the
+#: line). It is long enough that its far end lies beyond the arena: the only way past is round
+#: its tip.
 BARRIER_SIDES = ("+", "-")
 
 
@@ -534,25 +456,28 @@ def wall_segments(layout: str, half_length: float, start, goal) -> list[tuple[fl
     return [tuple(float(v) for v in (*p0, *p1)) for p0, p1 in segs]
 
 
-def segment_box(segment) -> detour.Box:
-    """The wall box around a centre line: as long as the segment, WALL_HALF_THICKNESS thick."""
+def segment_box(segment, geometry) -> detour.Box:
+    """The wall box around a centre line: as long as the segment, ``geometry.half_thickness``
+    thick (``geometry``: the task's ``BarrierGeometry``)."""
     x0, y0, x1, y1 = segment
     return detour.Box(center=((x0 + x1) / 2, (y0 + y1) / 2),
-                      half_size=(0.5 * math.hypot(x1 - x0, y1 - y0), WALL_HALF_THICKNESS),
+                      half_size=(0.5 * math.hypot(x1 - x0, y1 - y0), geometry.half_thickness),
                       yaw=math.atan2(y1 - y0, x1 - x0))
 
 
-def barrier_box(reach: float, side: str, start, goal) -> detour.Box:
+def barrier_box(reach: float, side: str, start, goal, geometry) -> detour.Box:
     """The barrier at level ``reach`` (D): along the left normal n of the start-goal line it
-    spans ``[-D, BARRIER_LENGTH - D]`` (side ``+``: it stands on the left of the line, looking
-    from start to goal, and its tip reaches D into the right half) or the mirror image (``-``)."""
+    spans ``[-D, geometry.length - D]`` (side ``+``: it stands on the left of the line, looking
+    from start to goal, and its tip reaches D into the right half) or the mirror image (``-``);
+    ``geometry.half_thickness`` thick (``geometry``: the task's ``BarrierGeometry``)."""
     if side not in BARRIER_SIDES:
         raise ValueError(f"barrier side must be one of {BARRIER_SIDES}; got {side!r}")
     m, _, n = _path_frame(start, goal)
     sign = 1.0 if side == "+" else -1.0
-    c = m + sign * (0.5 * BARRIER_LENGTH - float(reach)) * n
+    length = geometry.length
+    c = m + sign * (0.5 * length - float(reach)) * n
     return detour.Box(center=(float(c[0]), float(c[1])),
-                      half_size=(0.5 * BARRIER_LENGTH, WALL_HALF_THICKNESS),
+                      half_size=(0.5 * length, geometry.half_thickness),
                       yaw=math.atan2(n[1], n[0]))
 
 
@@ -591,9 +516,9 @@ BARRIER_PASSING_RETURN = {  # level D: best return passing the barrier
 
 class Walls(composer.Entity):
     """Static boxes (``detour.Box``; contype 2: they collide with the point only,
-    frictionless), ``WALL_HALF_HEIGHT`` high."""
+    frictionless), ``half_height`` high."""
 
-    def _build(self, boxes, solimp, solref, name: str = "walls"):
+    def _build(self, boxes, solimp, solref, half_height: float, name: str = "walls"):
         self._mjcf_root = mjcf.RootElement(model=name)
         self._geoms = []
         self._geom_ids = None
@@ -602,8 +527,8 @@ class Walls(composer.Entity):
             quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
             self._geoms.append(self._mjcf_root.worldbody.add(
                 "geom", name=f"wall{i}", type="box",
-                size=(*box.half_size, WALL_HALF_HEIGHT),
-                pos=(*box.center, WALL_HALF_HEIGHT), quat=quat,
+                size=(*box.half_size, half_height),
+                pos=(*box.center, half_height), quat=quat,
                 contype=2, conaffinity=2, condim=1, solimp=solimp, solref=solref,
                 rgba=(0.5, 0.5, 0.5, 1)))
 
@@ -634,16 +559,22 @@ class Walls(composer.Entity):
 
 
 class WallPerturbation(Perturbation):
+    """Walls across the task's start-goal line (``wall_segments``; ``spec.barrier`` sizes
+    them)."""
+
     name = "wall"
     OPTIONS = {"layout": "center"}
+    TASK_FACTS = ("barrier",)
 
     def __init__(self, task, level: float, layout: str = "center"):
         super().__init__(task, level)
         self._layout = layout
+        self._geometry = geometry = task.spec.barrier
         self._segments = wall_segments(layout, self._level, task.start, task.goal)
-        self._boxes = [segment_box(sg) for sg in self._segments]
+        self._boxes = [segment_box(sg, geometry) for sg in self._segments]
         robot = task.robot
-        self._prop = Walls(self._boxes, solimp=robot.SOLIMP, solref=robot.contact_solref)
+        self._prop = Walls(self._boxes, solimp=robot.SOLIMP, solref=robot.contact_solref,
+                           half_height=geometry.half_height)
         task.arena.attach(self._prop)
 
     @property
@@ -670,7 +601,8 @@ class WallPerturbation(Perturbation):
         d = super().describe()
         d.update(layout=self._layout, half_length=self._level,
                  segments=[list(s) for s in self._segments],
-                 half_thickness=WALL_HALF_THICKNESS, point_radius=self._task.robot.radius)
+                 half_thickness=self._geometry.half_thickness,
+                 point_radius=self._task.robot.radius)
         return d
 
 
@@ -681,15 +613,17 @@ class BarrierPerturbation(Perturbation):
 
     name = "barrier"
     OPTIONS = {"side": "+"}
+    TASK_FACTS = ("barrier",)
     level_settable = True  # the box is translated at run time; the model is not recompiled
 
     def __init__(self, task, level: float, side: str = "+"):
         super().__init__(task, level)
         self._side = side
-        self._box = barrier_box(self._level, side, task.start, task.goal)
+        self._geometry = geometry = task.spec.barrier
+        self._box = barrier_box(self._level, side, task.start, task.goal, geometry)
         robot = task.robot
         self._prop = Walls([self._box], solimp=robot.SOLIMP, solref=robot.contact_solref,
-                           name="barrier")
+                           half_height=geometry.half_height, name="barrier")
         task.arena.attach(self._prop)
 
     @property
@@ -715,7 +649,8 @@ class BarrierPerturbation(Perturbation):
 
     def set_level(self, physics, level: float) -> None:
         self._level = float(level)
-        self._box = barrier_box(self._level, self._side, self._task.start, self._task.goal)
+        self._box = barrier_box(self._level, self._side, self._task.start, self._task.goal,
+                                self._geometry)
         self._prop.move(physics, 0, self._box.center)
 
     def is_active(self, step: int) -> bool:

@@ -1,49 +1,48 @@
-"""``tasks.load``: the registry of tasks, perturbations, level grids and options."""
+"""``tasks.load``: the registry of task specs, perturbations, level grids and options.
+
+Every task is a ``TaskSpec`` (tasks/specs.py) defined in its task module and listed in that
+module's ``SPECS``; ``SPECS`` here is ``{name: spec}``, in ``TASKS`` order.
+"""
 
 from __future__ import annotations
 
 import numpy as np
 
 from tasks import adversary as adversary_hooks
-from tasks import environment, perturbations
-from tasks.locomotion import CheetahGoal, HopperVelocity, WalkerVelocity
-from tasks.navigation import Nav2D
+from tasks import environment, locomotion, navigation, perturbations
 from tasks.robots import ROBOT_KINDS
+from tasks.specs import TaskSpec
 
-TASKS = ("nav2d", "cheetah_goal", "walker_velocity", "hopper_velocity")
-
-_TASK_CLASSES = {
-    "nav2d": Nav2D,
-    "cheetah_goal": CheetahGoal,
-    "walker_velocity": WalkerVelocity,
-    "hopper_velocity": HopperVelocity,
-}
-
-PERTURBATIONS = {
-    "nav2d": ("barrier", "wall"),
-    "cheetah_goal": ("obstacle", "force", "motor"),
-    "walker_velocity": ("obstacle", "force", "motor"),
-    "hopper_velocity": ("obstacle", "force", "motor"),
-}
+#: ``{name: TaskSpec}``, every task of the suite
+SPECS: dict[str, TaskSpec] = {s.name: s for s in navigation.SPECS + locomotion.SPECS}
+TASKS = tuple(SPECS)
+PERTURBATIONS = {name: s.perturbations for name, s in SPECS.items()}
 
 BACKENDS = ("fast", "composer")
 _ENV_CLASSES = {"fast": environment.FastEnvironment, "composer": environment.ComposerEnvironment}
 
 #: options every task accepts, with defaults
 COMMON_OPTIONS = {"backend": "fast"}
-#: options of the locomotion tasks, with defaults: ``robot`` is ``"dm"`` (dm_control.suite's
-#: robots) or ``"gym"`` (the Gym models of the paper's code; tasks/robots.py, docs/tasks.md)
-ROBOT_TASKS = ("cheetah_goal", "walker_velocity", "hopper_velocity")
+#: options of the tasks with more than one robot kind (the locomotion tasks), with defaults:
+#: ``robot`` is ``"dm"`` (dm_control.suite's robots) or ``"gym"`` (the Gym models of the
+#: paper's code; tasks/robots.py, docs/tasks.md)
+ROBOT_TASKS = tuple(name for name, s in SPECS.items() if s.robot_option)
 ROBOT_OPTIONS = {"robot": "dm"}
 
 
+def spec(name: str) -> TaskSpec:
+    """The ``TaskSpec`` of task ``name`` (ValueError naming the valid tasks)."""
+    _check_name(name)
+    return SPECS[name]
+
+
 def _check_name(name):
-    if name not in TASKS:
+    if name not in SPECS:
         raise ValueError(f"unknown task {name!r}; valid tasks: {', '.join(TASKS)}")
 
 
 def _check_perturbation(name, perturbation):
-    valid = PERTURBATIONS[name]
+    valid = SPECS[name].perturbations
     if perturbation not in valid:
         raise ValueError(
             f"unknown perturbation {perturbation!r} for task {name!r}; valid perturbations: "
@@ -51,13 +50,15 @@ def _check_perturbation(name, perturbation):
 
 
 def _check_robot(name, robot):
-    if robot is None or (robot == "dm" and name not in ROBOT_TASKS):
+    task = SPECS[name]
+    if robot is None or (robot == "dm" and not task.robot_option):
         return "dm"  # (nav2d's point: only the default grids)
-    if name not in ROBOT_TASKS:
+    if not task.robot_option:
         raise ValueError(f"task {name!r} has no robot option; tasks with one: "
                          f"{', '.join(ROBOT_TASKS)}")
-    if robot not in ROBOT_KINDS:
-        raise ValueError(f"unknown robot {robot!r}; valid robots: {', '.join(ROBOT_KINDS)}")
+    if robot not in task.robots:
+        raise ValueError(f"unknown robot {robot!r}; valid robots: "
+                         f"{', '.join(k for k in ROBOT_KINDS if k in task.robots)}")
     return robot
 
 
@@ -68,7 +69,7 @@ def levels(name: str, perturbation: str, robot: str = "dm") -> np.ndarray:
     _check_name(name)
     _check_perturbation(name, perturbation)
     robot = _check_robot(name, robot)
-    return perturbations.ROBOT_LEVELS[robot][(name, perturbation)].copy()
+    return SPECS[name].grid(perturbation, robot)
 
 
 def reference_returns(name: str, perturbation: str, levels) -> dict | None:
@@ -85,7 +86,7 @@ def options(name: str, perturbation: str | None = None) -> dict:
     """The keyword options ``load`` accepts for (task, perturbation), with their defaults."""
     _check_name(name)
     opts = dict(COMMON_OPTIONS)
-    if name in ROBOT_TASKS:
+    if SPECS[name].robot_option:
         opts.update(ROBOT_OPTIONS)
     if perturbation is not None:
         _check_perturbation(name, perturbation)
@@ -140,10 +141,10 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
         if level != 0.0:
             raise ValueError(
                 f"level={level} given without a perturbation; choose one of "
-                f"{', '.join(PERTURBATIONS[name])}")
+                f"{', '.join(SPECS[name].perturbations)}")
     else:
-        level = perturbations.check_level(name, perturbation, level, robot)
-    task = _TASK_CLASSES[name](robot=robot) if name in ROBOT_TASKS else _TASK_CLASSES[name]()
+        level = perturbations.check_level(SPECS[name], perturbation, level, robot)
+    task = SPECS[name].build(robot)
     hook = None
     if perturbation is not None:
         hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)

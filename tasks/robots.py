@@ -14,12 +14,18 @@ Two families of the three locomotion robots (``RobotSpec.kind``):
 
 The XMLs are never copied: only the parts that conflict with (or silently change physics after)
 ``arena.attach`` are edited in memory; see docs/tasks.md.
+
+Each spec also carries the robot's facts that the perturbations and the RARL adversary read
+(``RobotFacts``: force joint, sign and calibrated scale, motor-failure actuators, adversary
+bodies, axes and bound), so a task on a robot gets them with the robot. ``POINT`` holds the
+nav2d point's.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 import os
 
 import numpy as np
@@ -43,10 +49,82 @@ def gym_assets_dir() -> str:
 
 
 @dataclasses.dataclass(frozen=True)
-class RobotSpec:
-    """What the tasks and perturbations need to know about one robot model."""
+class ForceCalibration:
+    """The force perturbation on one robot: level (the paper's force magnitude) -> generalised
+    force ``sign * scale * level`` on ``joint`` (measured with ``python -m tasks.calibration``;
+    table and method: docs/tasks.md)."""
+
+    joint: str  # the joint that matches the official code's dof 4
+    sign: float
+    scale: float
+    official_joint: str
+
+    def __post_init__(self):
+        if self.sign not in (-1.0, 1.0):
+            raise ValueError(f"force calibration of {self.joint!r}: sign must be +1 or -1; "
+                             f"got {self.sign!r}")
+        if not (math.isfinite(self.scale) and self.scale > 0):
+            raise ValueError(f"force calibration of {self.joint!r}: scale must be a positive "
+                             f"finite number; got {self.scale!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class AdversarySpec:
+    """What the RARL adversary (tasks/adversary.py) pushes on one robot: a 2D force along
+    ``axes`` (world axes, the plane of motion) on each of ``bodies`` (the first is the torso),
+    at most ``bound`` N per body and axis in the presets (launchers/configs.py)."""
+
+    bodies: tuple[str, ...]
+    axes: tuple[str, str]
+    bound: float
+
+    def __post_init__(self):
+        if not self.bodies or not all(isinstance(b, str) and b for b in self.bodies):
+            raise ValueError(f"adversary bodies must be body names; got {self.bodies!r}")
+        if len(self.axes) != 2 or len(set(self.axes)) != 2 or not set(self.axes) <= set("xyz"):
+            raise ValueError(f"adversary axes must be two of x, y, z; got {self.axes!r}")
+        if not (math.isfinite(self.bound) and self.bound >= 0):
+            raise ValueError(f"adversary bound must be a finite force >= 0 (N); "
+                             f"got {self.bound!r}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RobotFacts:
+    """What the perturbations and the RARL adversary know of a robot, whatever task it runs:
+    the force perturbation's joint, sign and calibrated scale (``force``; None: the robot takes
+    no force perturbation), the actuators a motor failure zeroes (``motor_failure``; empty: no
+    motor perturbation) and the adversary's bodies, axes and bound (``adversary``)."""
 
     name: str  # model name after attach; observation keys are "<name>/qpos", "<name>/qvel"
+    kind: str = "dm"  # "dm": dm_control.suite's model (and the nav2d point); "gym": Gym's
+    adversary: AdversarySpec
+    force: ForceCalibration | None = None
+    motor_failure: tuple[str, ...] = ()
+
+    def __post_init__(self):
+        if self.kind not in ROBOT_KINDS:
+            raise ValueError(f"robot {self.name!r}: unknown kind {self.kind!r}; valid kinds: "
+                             f"{', '.join(ROBOT_KINDS)}")
+        if not isinstance(self.adversary, AdversarySpec):
+            raise ValueError(f"robot {self.name!r}: adversary must be an AdversarySpec; "
+                             f"got {self.adversary!r}")
+        if self.force is not None and not isinstance(self.force, ForceCalibration):
+            raise ValueError(f"robot {self.name!r}: force must be a ForceCalibration or None; "
+                             f"got {self.force!r}")
+        if isinstance(self.motor_failure, str) or not all(
+                isinstance(a, str) and a for a in self.motor_failure):
+            raise ValueError(f"robot {self.name!r}: motor_failure must be actuator names; "
+                             f"got {self.motor_failure!r}")
+
+
+@dataclasses.dataclass(frozen=True, kw_only=True)
+class RobotSpec(RobotFacts):
+    """One planar robot model (cheetah, walker or hopper; dm_control.suite's or Gym's) and its
+    facts (``RobotFacts``), plus what the calibration measures it by: the hip joint and foot
+    body of its standing leg (``standing_leg``, its size: hip height above the sole) and the
+    model its force scale and size ratio are measured against (``calibration_model``: the Gym
+    model of the official code; None for the Gym models themselves). tasks/calibration.py."""
+
     xml: str  # file in dm_control/suite ("dm") or gymnasium/envs/mujoco/assets ("gym")
     physics_timestep: float  # the suite model's own timestep (kept, for parity)
     substeps: int  # physics steps per control step (SMERL's control dt)
@@ -59,49 +137,93 @@ class RobotSpec:
     init_qpos_noise: float = 0.0  # U(-n, n) added to qpos0 (the official reset noise)
     init_qvel_noise: float = 0.0  # U(-n, n) (walker, hopper) ...
     init_qvel_gaussian: float = 0.0  # ... or n * N(0, 1) (cheetah)
-    kind: str = "dm"  # "dm": dm_control.suite's model; "gym": gymnasium's (the paper's)
     # limited joints clipped into range after the reset noise (the dm hopper's knee range
     # excludes its qpos0; the official Gym resets do not clip)
     clip_initial_qpos: bool = True
+    standing_leg: tuple[str, str]  # (hip joint, foot body): the walker's right leg, the
+    #                                cheetah's back one
+    calibration_model: RobotSpec | None = None
 
     @property
     def control_timestep(self) -> float:
         return self.physics_timestep * self.substeps
 
 
-CHEETAH = RobotSpec(
-    name="cheetah", xml="cheetah.xml", physics_timestep=0.01, substeps=5, total_mass=14.0,
-    init_qpos_noise=0.1, init_qvel_gaussian=0.1,
-)
-WALKER = RobotSpec(
-    name="walker", xml="walker.xml", physics_timestep=0.0025, substeps=4, qvel_clip=10.0,
-    init_qpos_noise=0.005, init_qvel_noise=0.005,
-)
-HOPPER = RobotSpec(
-    name="hopper", xml="hopper.xml", physics_timestep=0.005, substeps=2, qvel_clip=10.0,
-    init_qpos_noise=0.005, init_qvel_noise=0.005,
-)
-ROBOTS = {spec.name: spec for spec in (CHEETAH, WALKER, HOPPER)}
-
 # The Gym models of the official code: their own physics timesteps and integrators (cheetah
 # 0.01 s Euler; walker and hopper 0.002 s RK4), frame skip 5 (control dt 0.05 / 0.01 / 0.01 s),
 # the official reset noise, velocities clipped at +-10 for walker and hopper (not the cheetah),
-# no clipping of the initial joint angles (the official resets do not clip).
+# no clipping of the initial joint angles (the official resets do not clip). Their force
+# perturbation is the official one, unscaled (-level on dof 4); their motor failures are the
+# official indices (cheetah 0, 1, 4, 5; walker and hopper 0, 1) by Gym actuator name (walker
+# and hopper motors are named after their joints, ``_fix_suite_model``). Their adversary bound
+# is the authors' (gym-adv: 5 N per body and axis for HalfCheetah, Hopper, Walker2d).
 GYM_CHEETAH = RobotSpec(
     name="cheetah", xml="half_cheetah.xml", physics_timestep=0.01, substeps=5, total_mass=14.0,
     init_qpos_noise=0.1, init_qvel_gaussian=0.1, kind="gym", clip_initial_qpos=False,
+    force=ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
+    motor_failure=("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5]
+    adversary=AdversarySpec(("torso", "bfoot", "ffoot"), ("x", "z"), 5.0),
+    standing_leg=("bthigh", "bfoot"),
 )
 GYM_WALKER = RobotSpec(
     name="walker", xml="walker2d.xml", physics_timestep=0.002, substeps=5, qvel_clip=10.0,
     init_qpos_noise=0.005, init_qvel_noise=0.005, kind="gym", clip_initial_qpos=False,
+    force=ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
+    motor_failure=("thigh_joint", "leg_joint"),  # [0, 1]: right thigh and knee
+    adversary=AdversarySpec(("torso", "foot", "foot_left"), ("x", "z"), 5.0),
+    standing_leg=("thigh_joint", "foot"),
 )
 GYM_HOPPER = RobotSpec(
     name="hopper", xml="hopper.xml", physics_timestep=0.002, substeps=5, qvel_clip=10.0,
     init_qpos_noise=0.005, init_qvel_noise=0.005, kind="gym", clip_initial_qpos=False,
+    force=ForceCalibration("leg_joint", -1.0, 1.0, "leg_joint (dof 4)"),
+    motor_failure=("thigh_joint", "leg_joint"),  # [0, 1]: the foot remains
+    adversary=AdversarySpec(("torso", "foot"), ("x", "z"), 5.0),
+    standing_leg=("thigh_joint", "foot"),
 )
 GYM_ROBOTS = {spec.name: spec for spec in (GYM_CHEETAH, GYM_WALKER, GYM_HOPPER)}
+
+# The dm robots. Force: the dm joint matching the official dof 4 and the scale that matches the
+# Gym model's response (tasks/calibration.py; docs/tasks.md "Force calibration"; the dm
+# hopper's knee axis is flipped, hence its sign). Motor failure: the zeroed actuators by dm
+# name, leaving each robot what the official code leaves it: cheetah bfoot and fthigh; walker
+# the right ankle and the left leg; hopper only its foot (official: thigh and knee zeroed of
+# thigh, knee, foot; the dm hopper's extra waist motor is zeroed too, so the ankle is all it
+# keeps). Adversary bound: the authors' 5 N scaled by the mass of the dm model over the Gym
+# model's, so the push per kilogram is the authors' (docs/rarl.md): cheetah 14.0/14.0 kg,
+# walker 28.54/23.68 kg, hopper 12.44/15.82 kg.
+CHEETAH = RobotSpec(
+    name="cheetah", xml="cheetah.xml", physics_timestep=0.01, substeps=5, total_mass=14.0,
+    init_qpos_noise=0.1, init_qvel_gaussian=0.1,
+    force=ForceCalibration("bshin", -1.0, 1.0, "bshin (dof 4)"),
+    motor_failure=("bthigh", "bshin", "fshin", "ffoot"),  # [0, 1, 4, 5], as official
+    adversary=AdversarySpec(("torso", "bfoot", "ffoot"), ("x", "z"), 5.0),
+    standing_leg=("bthigh", "bfoot"), calibration_model=GYM_CHEETAH,
+)
+WALKER = RobotSpec(
+    name="walker", xml="walker.xml", physics_timestep=0.0025, substeps=4, qvel_clip=10.0,
+    init_qpos_noise=0.005, init_qvel_noise=0.005,
+    force=ForceCalibration("right_knee", -1.0, 0.6, "leg_joint (dof 4)"),
+    motor_failure=("right_hip", "right_knee"),  # [0, 1], as official
+    adversary=AdversarySpec(("torso", "right_foot", "left_foot"), ("x", "z"), 6.0),
+    standing_leg=("right_hip", "right_foot"), calibration_model=GYM_WALKER,
+)
+HOPPER = RobotSpec(
+    name="hopper", xml="hopper.xml", physics_timestep=0.005, substeps=2, qvel_clip=10.0,
+    init_qpos_noise=0.005, init_qvel_noise=0.005,
+    force=ForceCalibration("knee", 1.0, 0.2, "leg_joint (dof 4)"),
+    motor_failure=("waist", "hip", "knee"),  # [0, 1, 2]: the ankle (foot) remains
+    adversary=AdversarySpec(("torso", "foot"), ("x", "z"), 3.9),
+    standing_leg=("hip", "foot"), calibration_model=GYM_HOPPER,
+)
+ROBOTS = {spec.name: spec for spec in (CHEETAH, WALKER, HOPPER)}
 #: the robot specs per kind: ``ROBOTS_BY_KIND[kind][name]``
 ROBOTS_BY_KIND = {"dm": ROBOTS, "gym": GYM_ROBOTS}
+
+#: the nav2d point (``PointRobot``): no force or motor perturbation; the adversary pushes it in
+#: its plane, 50 N moving the 1 kg point by 0.1 per control step, a tenth of the protagonist's
+#: own displacement per step (no authors' value)
+POINT = RobotFacts(name="point", adversary=AdversarySpec(("point",), ("x", "y"), 50.0))
 
 
 def suite_xml_path(spec: RobotSpec) -> str:
@@ -448,6 +570,10 @@ class PointRobot(composer.Entity):
     @property
     def mjcf_model(self):
         return self._mjcf_root
+
+    @property
+    def spec(self) -> RobotFacts:
+        return POINT
 
     @property
     def radius(self) -> float:

@@ -348,7 +348,7 @@ def test_obstacle_official_x_h0_identical_and_top_blocks(name):
         env = load(name, perturbation=perturbation, level=0.0, seed=2)
         runs.append(rollout(env, random_actions(env, 150, seed=2)))
     assert_same_timesteps(*runs)
-    assert env.perturbation.describe()["prop_position"][0] == tasks.OBSTACLE_X[name]
+    assert env.perturbation.describe()["prop_position"][0] == tasks.spec(name).obstacle.x
     top = float(tasks.levels(name, "obstacle", "gym")[-1])
     assert top == (0.55 if name == "cheetah_goal" else 0.575)
 
@@ -370,7 +370,7 @@ def test_obstacle_official_x_h0_identical_and_top_blocks(name):
     force = {"cheetah_goal": 150.0, "walker_velocity": 300.0, "hopper_velocity": 150.0}[name]
     free = pushed_max_x(load(name, seed=0), force)
     blocked = pushed_max_x(load(name, perturbation="obstacle", level=top, seed=0), force)
-    wall_x = tasks.OBSTACLE_X[name]
+    wall_x = tasks.spec(name).obstacle.x
     assert free > wall_x + 1.0 and blocked < wall_x + 0.5  # (hopper, 150 N: 3.81 vs 2.62)
 
 

@@ -11,6 +11,7 @@ from tasks import detour, navigation, perturbations
 
 START, GOAL = navigation.START, navigation.GOAL
 RADIUS = navigation.POINT_RADIUS
+GEOMETRY = tasks.spec("nav2d").barrier
 
 
 def _conditions():
@@ -32,7 +33,7 @@ def _local(box, p):
 
 def test_thickness_exceeds_one_substep_with_margin():
     max_substep = math.sqrt(2) / navigation.SUBSTEPS  # |a|_inf <= 1 per control step
-    assert RADIUS + perturbations.WALL_HALF_THICKNESS >= 1.2 * max_substep
+    assert RADIUS + GEOMETRY.half_thickness >= 1.2 * max_substep
 
 
 def _approaches(box, boxes):
@@ -127,7 +128,7 @@ def test_barrier_geometry_and_sides():
     n = np.array([-1.0, 1.0]) / math.sqrt(2)  # left of the start-goal line
     for side, sign in (("+", 1.0), ("-", -1.0)):
         for reach in (-0.25, 0.0, 0.3):
-            box = perturbations.barrier_box(reach, side, START, GOAL)
+            box = perturbations.barrier_box(reach, side, START, GOAL, GEOMETRY)
             tip = np.asarray(box.center) - sign * box.half_size[0] * n
             np.testing.assert_allclose((tip - m) @ n, -sign * reach, atol=1e-12)
             far = np.asarray(box.center) + sign * box.half_size[0] * n
@@ -158,7 +159,8 @@ def test_passing_return_recomputed_and_replayed_in_mujoco(level):
               bound=navigation.BOUND)
     stored = perturbations.BARRIER_PASSING_RETURN[level]
     for side in tasks.BARRIER_SIDES:  # mirror images: the same optimum
-        sol = detour.best_return([perturbations.barrier_box(level, side, START, GOAL)], **kw)
+        box = perturbations.barrier_box(level, side, START, GOAL, GEOMETRY)
+        sol = detour.best_return([box], **kw)
         assert sol.best_return == pytest.approx(stored, abs=1e-6)
         assert sol.clearance >= RADIUS
         # Replayed in the test world the optimal actions pass the barrier untouched and earn

@@ -66,7 +66,7 @@ def test_a_constant_force_moves_the_torso_in_the_pushed_direction(task):
                 break
         return _torso(env)
 
-    n = len(tasks.ADVERSARY_BODIES[task])
+    n = len(tasks.spec(task).robot("dm").adversary.bodies)
     fx, fz = np.tile([1.0, 0.0], n), np.tile([0.0, 1.0], n)
     base, forward, back, up = run(None), run(fx), run(-fx), run(fz)
     assert forward[0] > base[0] + 0.02 and back[0] < base[0] - 0.02

@@ -96,6 +96,56 @@ def test_levels_errors():
         tasks.levels("hopper_velocity", "wall")
 
 
+def test_specs_own_the_task_facts():
+    with pytest.raises(ValueError, match="valid tasks: nav2d, cheetah_goal"):
+        tasks.spec("ant")
+    assert tuple(tasks.SPECS) == tasks.TASKS
+    for name in tasks.TASKS:
+        spec = tasks.spec(name)
+        assert spec.name == name and spec.perturbations == tasks.PERTURBATIONS[name]
+        assert tasks.load(name).max_episode_steps == spec.episode_steps
+        for kind in spec.robot_kinds:
+            env = tasks.load(name, **({"robot": kind} if spec.robot_option else {}))
+            assert env.task.robot.spec is spec.robot(kind) and env.task.spec is spec
+    nav2d = tasks.spec("nav2d")
+    assert nav2d.planar and nav2d.extent == (-1.0, 4.5, -1.0, 4.5)
+    assert not nav2d.robot_option and nav2d.robot().adversary.axes == ("x", "y")
+    for name in LOCOMOTION:
+        spec = tasks.spec(name)
+        assert not spec.planar and spec.extent is None and spec.robot_kinds == ("dm", "gym")
+    # one robot spec serves every task on that robot (facts are not keyed by task)
+    assert tasks.spec("hopper_velocity").robot("gym") is tasks.GYM_ROBOTS["hopper"]
+    assert tasks.spec("walker_velocity").robot("dm").force.joint == "right_knee"
+
+
+def test_a_missing_fact_is_refused_when_the_spec_is_built():
+    from tasks import specs
+
+    walker = tasks.spec("walker_velocity")
+    kw = dict(name="walker_velocity", task_class=tasks.WalkerVelocity, episode_steps=200,
+              robots=dict(walker.robots), levels=dict(walker.levels), obstacle=walker.obstacle)
+    specs.TaskSpec(**kw)
+    no_force = {"dm": tasks.RobotFacts(name="walker", adversary=tasks.POINT.adversary)}
+    with pytest.raises(ValueError, match="force perturbation needs the 'dm' robot's 'force'"):
+        specs.TaskSpec(**{**kw, "robots": no_force})
+    with pytest.raises(ValueError, match="obstacle perturbation needs the task's 'obstacle'"):
+        specs.TaskSpec(**{**kw, "obstacle": None})
+    with pytest.raises(ValueError, match="obstacle.size_scale lacks robot kind"):
+        specs.TaskSpec(**{**kw, "obstacle": specs.ObstacleAnchor(2.5, {"dm": 1.0})})
+    with pytest.raises(ValueError, match="unknown perturbation 'wind'"):
+        specs.TaskSpec(**{**kw, "levels": {"wind": (1.0,)}})
+    with pytest.raises(ValueError, match="episode_steps"):
+        specs.TaskSpec(**{**kw, "episode_steps": 0})
+    with pytest.raises(ValueError, match="named 'walker_velocity'"):
+        specs.TaskSpec(**{**kw, "name": "walker_run"})
+    with pytest.raises(ValueError, match="planar task needs extent"):
+        specs.TaskSpec(**{**kw, "planar": True})
+    with pytest.raises(ValueError, match="adversary must be an AdversarySpec"):
+        tasks.RobotFacts(name="walker", adversary=None)
+    with pytest.raises(ValueError, match="sign"):
+        tasks.ForceCalibration("knee", 2.0, 1.0, "leg_joint (dof 4)")
+
+
 @pytest.mark.parametrize("backend", tasks.BACKENDS)
 def test_bad_actions_raise_before_physics_steps(backend):
     env = tasks.load("walker_velocity", seed=0, backend=backend)
@@ -494,7 +544,7 @@ def test_force_window_pulse_and_sustained(name, level):
     actions = random_actions(base, 40, seed=1) * 0.1
     ref = rollout(base, actions)
     key = list(ref[0].observation)[0]
-    cal = tasks.FORCE_CALIBRATION[name]
+    cal = tasks.spec(name).robot("dm").force
     runs = {}
     for mode in ("pulse", "sustained"):
         env = tasks.load(name, perturbation="force", level=level, mode=mode, seed=0)
@@ -535,7 +585,7 @@ def test_force_joints_are_named_not_indexed():
                                          ("hopper_velocity", 30.0)])
 def test_motor_failure_zeroes_exactly_those_ctrl_entries_in_window(name, level):
     env = tasks.load(name, perturbation="motor", level=level, seed=0)
-    idx = tasks.MOTOR_FAILURE_ACTUATORS[name]
+    idx = tasks.spec(name).robot("dm").motor_failure
     names = env.action_spec().name.split("\t")
     index = env.perturbation.actuator_indices
     assert [names[i].split("/")[1] for i in index] == list(idx)
@@ -569,7 +619,7 @@ def test_obstacle_h0_is_identical_to_no_obstacle(name):
         runs.append(rollout(env, random_actions(env, 150, seed=2)))
     assert_same_timesteps(*runs)
     d = env.perturbation.describe()
-    assert d["prop_top_z"] < 0 and d["prop_position"][0] == tasks.OBSTACLE_X[name]
+    assert d["prop_top_z"] < 0 and d["prop_position"][0] == tasks.spec(name).obstacle.x
     json.dumps(d)
 
 
@@ -598,7 +648,7 @@ def test_tall_obstacle_blocks_a_scripted_push(name, force):
     free = _pushed_max_x(tasks.load(name, seed=0), force, 2.0)
     blocked = _pushed_max_x(tasks.load(name, perturbation="obstacle", level=top, seed=0),
                             force, 2.0)
-    wall_x = tasks.OBSTACLE_X[name]
+    wall_x = tasks.spec(name).obstacle.x
     assert free > wall_x + 3.0
     assert blocked < wall_x + 0.5
 
@@ -615,7 +665,7 @@ def test_obstacle_grid_top_relative_to_hip_height_matches_the_papers():
     for name in LOCOMOTION:
         sizes = calibration.robot_sizes(name)
         dm_hip, gym_hip = sizes["dm"]["hip_height"], sizes["gym"]["hip_height"]
-        scale = tasks.OBSTACLE_SIZE_SCALE[name]
+        scale = tasks.spec(name).obstacle.size_scale["dm"]
         top = float(tasks.levels(name, "obstacle")[-1])
         assert top == pytest.approx(scale * paper_top[name], abs=1e-6)
         tolerance = 0.002 if name == "hopper_velocity" else 0.015  # walker: 1.000 vs 1.010 m
