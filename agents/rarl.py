@@ -169,26 +169,27 @@ def _check_fields(values: Mapping[str, Any]) -> None:
                          f"valid fields: {', '.join(valid)}")
 
 
-# Per-task values (docs/rarl.md). The adversary bound is the authors' force (gym-adv: 5 N per
-# body and axis for HalfCheetah, Hopper, Walker2d) scaled by the mass of our dm model over the
-# Gym model's, so the push per kilogram is the authors': cheetah 14.0/14.0 kg, walker
-# 28.54/23.68 kg, hopper 12.44/15.82 kg. nav2d (no authors' value): 50 N moves the 1 kg point by
-# 0.1 per control step, a tenth of the protagonist's own displacement per step.
+# Per-task agent values (docs/rarl.md). The environment's values come from the caller
+# (launchers/configs.py): the adversary bound is the robot's (the authors' force, gym-adv: 5 N per
+# body and axis for HalfCheetah, Hopper, Walker2d, scaled by the mass of our dm model over the
+# Gym model's) and the episode length is the task's.
 TASK_RARL: dict[str, dict[str, Any]] = {
-    "nav2d": dict(batch_size=1000, hidden_sizes=(32, 32), adversary_bound=50.0,
-                  max_episode_steps=100),
-    "cheetah_goal": dict(batch_size=4000, adversary_bound=5.0, max_episode_steps=500),
-    "walker_velocity": dict(batch_size=4000, adversary_bound=6.0, max_episode_steps=200),
-    "hopper_velocity": dict(batch_size=4000, adversary_bound=3.9, max_episode_steps=200),
+    "nav2d": dict(batch_size=1000, hidden_sizes=(32, 32)),
+    "cheetah_goal": dict(batch_size=4000),
+    "walker_velocity": dict(batch_size=4000),
+    "hopper_velocity": dict(batch_size=4000),
 }
 
 
-def rarl_config(task: str, **overrides: Any) -> RarlConfig:
-    """The per-task RARL preset with ``overrides`` applied."""
+def rarl_config(task: str, *, adversary_bound: float, max_episode_steps: int,
+                **overrides: Any) -> RarlConfig:
+    """The per-task RARL preset for an environment whose adversary hook has ``adversary_bound``
+    (N) and whose episodes last ``max_episode_steps``, with ``overrides`` applied."""
     if task not in TASK_RARL:
         raise ValueError(f"unknown task {task!r} for rarl; valid tasks: {', '.join(TASK_RARL)}")
     _check_fields(overrides)
-    return RarlConfig(**{"task": task, **TASK_RARL[task], **overrides})
+    return RarlConfig(**{"task": task, **TASK_RARL[task], "adversary_bound": adversary_bound,
+                         "max_episode_steps": max_episode_steps, **overrides})
 
 
 def _obs_layout(observation_spec, keys):

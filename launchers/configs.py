@@ -10,70 +10,105 @@ official code (docs/agents.md): budgets nav2d 50k, cheetah_goal 200k, walker/hop
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
+from typing import Any
+
 import ml_collections
 
 import agents
 import tasks
 
-BUDGETS = {
-    "nav2d": 50_000,
-    "cheetah_goal": 200_000,
-    "walker_velocity": 1_000_000,
-    "hopper_velocity": 1_000_000,
-}
-EPISODE_STEPS = {"nav2d": 100, "cheetah_goal": 500, "walker_velocity": 200, "hopper_velocity": 200}
-# Per-task agent overrides of the continuous-control defaults in agents.DiversityConfig.
-TASK_AGENT = {
-    "nav2d": dict(agents.PAPER_NAV2D),
-    "cheetah_goal": {},
-    "walker_velocity": {},
-    "hopper_velocity": {},
-}
-CHECKPOINT_EVERY = {"nav2d": 5_000, "cheetah_goal": 20_000, "walker_velocity": 50_000,
-                    "hopper_velocity": 50_000}
 RARL_BUDGET_FACTOR = 5  # the paper trains RARL for 5x the env steps of SAC
 
-# Evaluation conditions: per task, condition name -> (perturbation, tasks.load options). Each
-# condition is evaluated over the perturbation's level grid into eval/<name>.json; reproduce and
-# `launchers.evaluate --perturbation=all` evaluate all of them, in this order. The force test
-# runs in both modes: the paper's pulse (steps 10..15) and the sustained torque the official code
-# effectively applied (docs/tasks.md).
-EVAL_CONDITIONS = {
-    "nav2d": {
-        # the barrier from either side of the start-goal line (latents come in mirror bundles)
-        "barrier_plus": ("barrier", {"side": "+"}),
-        "barrier_minus": ("barrier", {"side": "-"}),
-        # the walls: most of their levels cost far more than ε to pass (the harder regime)
-        "wall": ("wall", {"layout": "center"}),
-        "wall_offset": ("wall", {"layout": "offset"}),
-        "wall_u": ("wall", {"layout": "u"}),
-    },
-    "cheetah_goal": {
+
+@dataclasses.dataclass(frozen=True)
+class Protocol:
+    """How the paper trains and evaluates one task: its protocol row. The task's own facts
+    (episode length, robots and their adversary bound, level grids) are its spec,
+    ``tasks.spec(task)``; adding a task touches its task module and one row here.
+
+    Fields:
+      budget: env steps of training (SAC, SMERL, ...; RARL trains ``RARL_BUDGET_FACTOR`` x).
+      checkpoint_every: env steps between checkpoints.
+      eval_conditions: condition name -> (perturbation, tasks.load options). Each condition is
+        evaluated over the perturbation's level grid into eval/<name>.json; reproduce and
+        ``launchers.evaluate --perturbation=all`` evaluate all of them, in this order.
+      agent: per-task agent overrides of the continuous-control defaults in
+        agents.DiversityConfig.
+    """
+
+    budget: int
+    checkpoint_every: int
+    eval_conditions: Mapping[str, tuple[str, Mapping[str, Any]]]
+    agent: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    def check(self, task: str) -> None:
+        """ValueError unless every condition names a perturbation and options of ``task``."""
+        for name, (perturbation, options) in self.eval_conditions.items():
+            try:
+                valid = tasks.options(task, perturbation)
+            except ValueError as e:
+                raise ValueError(f"protocol of {task!r}, condition {name!r}: {e}") from None
+            unknown = sorted(set(options) - set(valid))
+            if unknown:
+                raise ValueError(f"protocol of {task!r}, condition {name!r}: unknown option(s) "
+                                 f"{', '.join(unknown)}; valid options: {', '.join(valid)}")
+
+
+def _locomotion_conditions() -> dict[str, tuple[str, dict]]:
+    """The locomotion tasks' conditions. The force test runs in both modes: the paper's pulse
+    (steps 10..15) and the sustained torque the official code effectively applied
+    (docs/tasks.md)."""
+    return {
         "obstacle": ("obstacle", {}),
         "force_pulse": ("force", {"mode": "pulse"}),
         "force_sustained": ("force", {"mode": "sustained"}),
         "motor": ("motor", {}),
-    },
-    "walker_velocity": {
-        "obstacle": ("obstacle", {}),
-        "force_pulse": ("force", {"mode": "pulse"}),
-        "force_sustained": ("force", {"mode": "sustained"}),
-        "motor": ("motor", {}),
-    },
-    "hopper_velocity": {
-        "obstacle": ("obstacle", {}),
-        "force_pulse": ("force", {"mode": "pulse"}),
-        "force_sustained": ("force", {"mode": "sustained"}),
-        "motor": ("motor", {}),
-    },
+    }
+
+
+PROTOCOLS = {
+    "nav2d": Protocol(
+        budget=50_000, checkpoint_every=5_000, agent=dict(agents.PAPER_NAV2D),
+        eval_conditions={
+            # the barrier from either side of the start-goal line (latents come in mirror
+            # bundles)
+            "barrier_plus": ("barrier", {"side": "+"}),
+            "barrier_minus": ("barrier", {"side": "-"}),
+            # the walls: most of their levels cost far more than ε to pass (the harder regime)
+            "wall": ("wall", {"layout": "center"}),
+            "wall_offset": ("wall", {"layout": "offset"}),
+            "wall_u": ("wall", {"layout": "u"}),
+        }),
+    "cheetah_goal": Protocol(budget=200_000, checkpoint_every=20_000,
+                             eval_conditions=_locomotion_conditions()),
+    "walker_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
+                                eval_conditions=_locomotion_conditions()),
+    "hopper_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
+                                eval_conditions=_locomotion_conditions()),
 }
+if set(PROTOCOLS) != set(tasks.TASKS):
+    raise ValueError(f"launchers/configs.py PROTOCOLS must have one row per task: tasks without "
+                     f"one: {sorted(set(tasks.TASKS) - set(PROTOCOLS))}; rows without a task: "
+                     f"{sorted(set(PROTOCOLS) - set(tasks.TASKS))}")
+for _task, _row in PROTOCOLS.items():
+    _row.check(_task)
+
+# Views by field, in tasks.TASKS order.
+BUDGETS = {t: PROTOCOLS[t].budget for t in tasks.TASKS}
+TASK_AGENT = {t: PROTOCOLS[t].agent for t in tasks.TASKS}
+EVAL_CONDITIONS = {t: PROTOCOLS[t].eval_conditions for t in tasks.TASKS}
+#: the tasks' episode lengths (their specs')
+EPISODE_STEPS = {t: tasks.spec(t).episode_steps for t in tasks.TASKS}
 
 
 def eval_conditions(task: str) -> dict[str, tuple[str, dict]]:
     """The task's evaluation conditions, ``{name: (perturbation, options)}`` (a copy)."""
-    if task not in EVAL_CONDITIONS:
-        raise ValueError(f"unknown task {task!r}; valid: {', '.join(EVAL_CONDITIONS)}")
-    return {name: (pert, dict(opts)) for name, (pert, opts) in EVAL_CONDITIONS[task].items()}
+    if task not in PROTOCOLS:
+        raise ValueError(f"unknown task {task!r}; valid: {', '.join(PROTOCOLS)}")
+    return {name: (pert, dict(opts))
+            for name, (pert, opts) in PROTOCOLS[task].eval_conditions.items()}
 
 
 def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
@@ -95,7 +130,9 @@ ALL_METHODS = tuple(agents.METHODS) + ("rarl",)
 def agent_config(task: str, method: str, **overrides) -> dict:
     """The agent section: the method's preset, the task's paper values, then ``overrides``."""
     if method == "rarl":
-        return agents.rarl_config(task, **overrides).to_dict()
+        return agents.rarl_config(
+            task, adversary_bound=tasks.spec(task).robot("dm").adversary.bound,
+            max_episode_steps=EPISODE_STEPS[task], **overrides).to_dict()
     values = {**TASK_AGENT[task], "max_episode_steps": EPISODE_STEPS[task], **overrides}
     return agents.method_config(method, **values).to_dict()
 
@@ -110,7 +147,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
     c.method = method
     c.seed = 0
     c.total_steps = BUDGETS[task] * (RARL_BUDGET_FACTOR if method == "rarl" else 1)
-    c.checkpoint_every = CHECKPOINT_EVERY[task]
+    c.checkpoint_every = PROTOCOLS[task].checkpoint_every
     c.log_every = 1_000              # env steps between progress lines / interval rows
     c.final_episodes = 10            # deterministic episodes per latent in final.json
     c.r_sac_episodes = 20            # fresh stochastic episodes per latent in final.json; for
@@ -122,7 +159,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
         "n_report": 5,               # fresh episodes of the selected latent, reported
         "workers": 0,                # processes; 0 = every core
         "seed": 0,                   # base of the evaluation episodes' seeds
-        "perturbations": tuple(EVAL_CONDITIONS[task]),  # conditions evaluated by default
+        "perturbations": tuple(PROTOCOLS[task].eval_conditions),  # evaluated by default
         "force_mode": "pulse",       # what the plain name 'force' means: force_<force_mode>
     })
     return c

@@ -2,14 +2,16 @@
 
     python -m launchers.evaluate --workdir=DIR --perturbation=force_sustained   # or =all
 
-``--perturbation`` names an evaluation condition (launchers/configs.py ``EVAL_CONDITIONS``: a
-perturbation with its options, e.g. ``force_pulse`` / ``force_sustained``), ``all`` (every
-condition of the task) or, by default, the run's ``config.eval.perturbations``; the plain name
-``force`` means ``force_<config.eval.force_mode>``. For each level, each latent runs ``n_select``
-deterministic episodes; the best latent (highest mean) then runs ``n_report`` fresh episodes,
-whose mean is the reported return. Also measures every latent on the unperturbed task (for the
+``--perturbation`` names an evaluation condition (the task's protocol row in
+launchers/configs.py, ``PROTOCOLS[task].eval_conditions``: a perturbation with its options,
+e.g. ``force_pulse`` / ``force_sustained``), ``all`` (every condition of the task) or, by
+default, the run's ``config.eval.perturbations``; the plain name ``force`` means
+``force_<config.eval.force_mode>``. For each level, each latent runs ``n_select`` deterministic
+episodes; the best latent (highest mean) then runs ``n_report`` fresh episodes, whose mean is
+the reported return. Also measures every latent on the unperturbed task (for the
 sub-optimality figure). Writes ``DIR/eval/<condition>.json`` (atomically); levels are spread over
-every core. Defaults come from the run's ``config.eval``.
+every core. Defaults come from the run's ``config.eval``; the level grids are the task's
+(``tasks.levels``, its spec's).
 """
 
 from __future__ import annotations

@@ -37,7 +37,7 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
             perturbation, options = conditions[perturbation]
         else:
             common.check_choice(f"perturbation or evaluation condition for {config.task}",
-                                perturbation, list(tasks.PERTURBATIONS[config.task])
+                                perturbation, list(tasks.spec(config.task).perturbations)
                                 + list(conditions))
             options = runs.perturbation_options(config, perturbation)
     else:
@@ -60,7 +60,7 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
         env = runs.make_env(config, perturbation=perturbation, level=level, seed=seed, **options)
     except ValueError as e:
         raise common.UserError(str(e)) from None
-    planar = config.task == "nav2d"
+    planar = tasks.spec(config.task).planar  # paths in the ground plane (x, y)
     rollouts = [recording.collect_rollout(env, agent, z, planar_xy=planar) for z in latents]
     recording.write_recording(
         out, rollouts, dt=env.control_timestep,

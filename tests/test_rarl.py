@@ -33,6 +33,14 @@ def _torso(env):
     return env.measurements()["body_xyz"]
 
 
+def _preset(task, **overrides):
+    """The task's RARL preset as launchers/configs.py builds it (the robot's adversary bound,
+    the task's episode length)."""
+    spec = tasks.spec(task)
+    return rarl_config(task, adversary_bound=spec.robot("dm").adversary.bound,
+                       max_episode_steps=spec.episode_steps, **overrides)
+
+
 # ============================================================================ the hook
 @pytest.mark.parametrize("task", tasks.TASKS)
 def test_zero_adversary_action_leaves_the_trajectory_identical(task):
@@ -227,7 +235,7 @@ def _collect(agent, env, state):
 
 @pytest.mark.parametrize("adversary_iterations", [0, 1])
 def test_every_accepted_trpo_update_respects_the_kl_bound(adversary_iterations):
-    cfg = rarl_config("nav2d", batch_size=400, adversary_iterations=adversary_iterations)
+    cfg = _preset("nav2d", batch_size=400, adversary_iterations=adversary_iterations)
     env = tasks.load("nav2d", seed=0, adversary=cfg.adversary_bound)
     agent = RarlAgent(env, cfg, seed=0)
     state, measured = {}, []
@@ -255,7 +263,7 @@ def test_every_accepted_trpo_update_respects_the_kl_bound(adversary_iterations):
 
 
 def test_a_step_that_does_not_improve_the_surrogate_is_rejected(monkeypatch):
-    cfg = rarl_config("nav2d", batch_size=300, adversary_iterations=0)
+    cfg = _preset("nav2d", batch_size=300, adversary_iterations=0)
     env = tasks.load("nav2d", seed=1)
     agent = RarlAgent(env, cfg, seed=1)
     _collect(agent, env, {})
@@ -281,7 +289,7 @@ def test_trpo_improves_the_nav2d_return(seed):
     """Plain TRPO (adversary off), 6 iterations of 1000 steps: the deterministic return goes
     from ~-490 (the initial mean action is ~0: the point stays at the start) to near the
     optimum (~-6.4; measured -8 to -10 after 8 iterations for seeds 0-4)."""
-    cfg = rarl_config("nav2d", adversary_iterations=0)
+    cfg = _preset("nav2d", adversary_iterations=0)
     env = tasks.load("nav2d", seed=seed)
     agent = RarlAgent(env, cfg, seed=seed)
     before = _deterministic_nav2d_return(agent)
@@ -297,7 +305,7 @@ def test_trpo_improves_the_nav2d_return(seed):
 
 # ============================================================================ RARL
 def test_the_two_phases_alternate_as_configured():
-    cfg = rarl_config("nav2d", protagonist_iterations=2, adversary_iterations=1, **TINY)
+    cfg = _preset("nav2d", protagonist_iterations=2, adversary_iterations=1, **TINY)
     assert [cfg.player(i) for i in range(6)] == ["protagonist", "protagonist", "adversary"] * 2
     env = tasks.load("nav2d", seed=0, adversary=cfg.adversary_bound)
     agent = RarlAgent(env, cfg, seed=0)
@@ -327,7 +335,7 @@ def test_the_two_phases_alternate_as_configured():
 
 
 def _loop(seed, **overrides):
-    cfg = rarl_config("nav2d", **{**TINY, **overrides})
+    cfg = _preset("nav2d", **{**TINY, **overrides})
     env = tasks.load("nav2d", seed=seed, adversary=cfg.adversary_bound)
     return EnvironmentLoop(env, RarlAgent(env, cfg, seed=seed))
 
@@ -403,27 +411,31 @@ def test_act_policy_and_policy_state():
 
 def test_configs_and_construction_errors():
     for task in tasks.TASKS:
-        cfg = rarl_config(task)
+        cfg = _preset(task)
         assert cfg.max_kl == 0.01 and cfg.adversary_iterations == 1
         assert RarlConfig.from_dict(cfg.to_dict()) == cfg
-    assert {t: rarl_config(t).adversary_bound for t in tasks.TASKS} == {
-        "nav2d": 50.0, "cheetah_goal": 5.0, "walker_velocity": 6.0, "hopper_velocity": 3.9}
-    with pytest.raises(ValueError, match="unknown RarlConfig field"):
-        rarl_config("nav2d", alpha=1.0)
-    with pytest.raises(ValueError, match="max_kl"):
-        rarl_config("nav2d", max_kl=0.0)
-    with pytest.raises(ValueError, match="unknown task"):
-        rarl_config("moon")
-    with pytest.raises(ValueError, match="adversary=<bound>"):
-        RarlAgent(tasks.load("nav2d"), rarl_config("nav2d"), seed=0)
-    with pytest.raises(ValueError, match="adversary bound is 5.0"):
-        RarlAgent(tasks.load("nav2d", adversary=5.0), rarl_config("nav2d"), seed=0)
-    RarlAgent(tasks.load("nav2d"), rarl_config("nav2d", adversary_iterations=0), seed=0)
     from launchers import configs
+
+    presets = {t: configs.agent_config(t, "rarl") for t in tasks.TASKS}
+    assert {t: p["adversary_bound"] for t, p in presets.items()} == {
+        "nav2d": 50.0, "cheetah_goal": 5.0, "walker_velocity": 6.0, "hopper_velocity": 3.9}
+    assert {t: p["max_episode_steps"] for t, p in presets.items()} == {
+        "nav2d": 100, "cheetah_goal": 500, "walker_velocity": 200, "hopper_velocity": 200}
+    with pytest.raises(ValueError, match="unknown RarlConfig field"):
+        _preset("nav2d", alpha=1.0)
+    with pytest.raises(ValueError, match="max_kl"):
+        _preset("nav2d", max_kl=0.0)
+    with pytest.raises(ValueError, match="unknown task"):
+        rarl_config("moon", adversary_bound=5.0, max_episode_steps=100)
+    with pytest.raises(ValueError, match="adversary=<bound>"):
+        RarlAgent(tasks.load("nav2d"), _preset("nav2d"), seed=0)
+    with pytest.raises(ValueError, match="adversary bound is 5.0"):
+        RarlAgent(tasks.load("nav2d", adversary=5.0), _preset("nav2d"), seed=0)
+    RarlAgent(tasks.load("nav2d"), _preset("nav2d", adversary_iterations=0), seed=0)
 
     c = configs.get_config("nav2d", "rarl")
     assert c.total_steps == 5 * configs.BUDGETS["nav2d"]
-    assert agents.RarlConfig.from_dict(c.agent.to_dict()) == rarl_config("nav2d")
+    assert agents.RarlConfig.from_dict(c.agent.to_dict()) == _preset("nav2d")
 
 
 # ============================================================================ launchers

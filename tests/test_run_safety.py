@@ -129,8 +129,9 @@ def test_diversity_config_refuses_values_of_the_wrong_kind():
 
 def test_rarl_config_refuses_values_of_the_wrong_kind():
     import agents
+    from launchers import configs
 
-    base = agents.rarl_config("cheetah_goal").to_dict()
+    base = configs.agent_config("cheetah_goal", "rarl")
     for bad, message in ((dict(max_kl=float("nan")), "max_kl=nan"),
                          (dict(hidden_sizes=("abc",)), "hidden_sizes=('abc',)"),
                          (dict(batch_size=2.5), "batch_size=2.5")):
