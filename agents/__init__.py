@@ -10,11 +10,24 @@ that pushes the robot through the environment's adversary hook::
 
     env = tasks.load("walker_velocity", seed=0, adversary=6.0)
     agent = agents.RarlAgent(env, agents.rarl_config("walker_velocity"), seed=0)
+
+Either agent is built from a run config by the one factory, ``agents.make_agent(config, env)``
+(agents/factory.py), which asks the method's family (``agents.family``), never its name.
 """
 
 from agents.config import METHODS, PAPER_NAV2D, DiversityConfig, method_config
 from agents.diversity import STAT_KEYS, DiversityAgent, LatentPolicy
+from agents.factory import (
+    ALL_METHODS,
+    DIVERSITY,
+    FAMILIES,
+    RARL,
+    family,
+    make_agent,
+    parse_agent_config,
+)
 from agents.rarl import RarlAgent, RarlConfig, rarl_config
 
-__all__ = ["METHODS", "PAPER_NAV2D", "STAT_KEYS", "DiversityAgent", "DiversityConfig",
-           "LatentPolicy", "RarlAgent", "RarlConfig", "method_config", "rarl_config"]
+__all__ = ["ALL_METHODS", "DIVERSITY", "FAMILIES", "METHODS", "PAPER_NAV2D", "RARL", "STAT_KEYS",
+           "DiversityAgent", "DiversityConfig", "LatentPolicy", "RarlAgent", "RarlConfig",
+           "family", "make_agent", "method_config", "parse_agent_config", "rarl_config"]

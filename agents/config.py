@@ -24,8 +24,6 @@ from typing import Any
 
 import torch
 
-METHODS = ("sac", "sac_k", "diayn", "sac_diayn", "smerl")
-
 _PRESETS: dict[str, dict[str, Any]] = {
     "sac": dict(num_latents=1, task_weight=1.0, alpha=0.0, gate=False),
     "sac_k": dict(num_latents=5, task_weight=1.0, alpha=0.0, gate=False),
@@ -33,6 +31,7 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "sac_diayn": dict(num_latents=5, task_weight=1.0, alpha=0.5, gate=False),
     "smerl": dict(num_latents=5, task_weight=1.0, alpha=10.0, gate=True),
 }
+METHODS = tuple(_PRESETS)  # the methods of this agent family: its presets, in table order
 
 # Paper appendix Table 2 (2D navigation); episodes are 100 steps long.
 PAPER_NAV2D = dict(hidden_sizes=(32, 32), batch_size=128, tau=0.01, eps_fraction=0.05,

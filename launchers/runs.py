@@ -102,9 +102,8 @@ def check_config(config) -> None:
             configs.resolve_condition(config.task, name, mode)
         except ValueError as e:
             raise common.UserError(f"config.eval.perturbations: {e}") from None
-    cls = agents.RarlConfig if config.method == "rarl" else agents.DiversityConfig
     try:
-        cls.from_dict(config.agent.to_dict())
+        agents.parse_agent_config(config.method, config.agent.to_dict())
     except (ValueError, TypeError) as e:
         raise common.UserError(f"config.agent: {e}") from None
 
@@ -257,16 +256,10 @@ def make_env(config, *, perturbation=None, level=0.0, seed=None, **extra):
 
 
 def make_agent(config, env):
-    if config.method == "rarl":
-        rarl = agents.RarlConfig.from_dict(config.agent.to_dict())
-        # The adversary pushes the robot of the training env only, through its hook
-        # (tasks/adversary.py); evaluation envs come from make_env and never have one.
-        if rarl.adversary_enabled and getattr(env, "adversary", None) is None:
-            tasks.attach_adversary(env, rarl.adversary_bound)
-        return agents.RarlAgent(env, rarl, seed=int(config.seed))
-    agent_cfg = agents.DiversityConfig.from_dict(config.agent.to_dict())
-    return agents.DiversityAgent(env.observation_spec(), env.action_spec(), agent_cfg,
-                                 seed=int(config.seed))
+    """The run's agent (``agents.make_agent``). A RARL agent's adversary pushes the robot of the
+    training env only, through its hook (tasks/adversary.py); evaluation envs come from
+    make_env and never have one."""
+    return agents.make_agent(config, env, attach_adversary=tasks.attach_adversary)
 
 
 def policy_state(agent) -> dict:

@@ -24,6 +24,27 @@ def make_agent(method="smerl", seed=0, env=None, **overrides):
     return DiversityAgent(env.observation_spec(), env.action_spec(), cfg, seed=seed), env
 
 
+def test_one_factory_builds_every_family_from_a_run_config():
+    assert agents.ALL_METHODS == agents.METHODS + ("rarl",)
+    assert {m: agents.family(m) for m in agents.ALL_METHODS} == {
+        **{m: agents.DIVERSITY for m in agents.METHODS}, "rarl": agents.RARL}
+    with pytest.raises(ValueError, match="unknown method 'ppo'"):
+        agents.family("ppo")
+    env = PointEnv()
+    values = method_config("sac_k", **SMALL).to_dict()
+    agent = agents.make_agent({"method": "sac_k", "seed": 3, "agent": values}, env)
+    twin = DiversityAgent(env.observation_spec(), env.action_spec(),
+                          agents.DiversityConfig.from_dict(values), seed=3)
+    assert isinstance(agent, DiversityAgent) and agent.num_latents == 5
+    for a, b in zip(agent.policy_state_dict()["policy"].values(),
+                    twin.policy_state_dict()["policy"].values(), strict=True):
+        assert torch.equal(a, b)  # the same seed, the same networks
+    assert isinstance(agents.parse_agent_config("rarl", agents.rarl_config("nav2d").to_dict()),
+                      agents.RarlConfig)
+    with pytest.raises(ValueError, match="unknown RarlConfig field"):
+        agents.parse_agent_config("rarl", values)  # a diversity section is no RARL config
+
+
 def add_episode(agent, rewards, latent, obs=None, terminal=False):
     """Write one episode of given task rewards straight into the agent's buffer."""
     buf = agent.buffer
@@ -45,6 +66,7 @@ def test_method_presets():
         cfg = method_config(method)
         assert (cfg.num_latents, cfg.task_weight, cfg.alpha, cfg.gate) == (k, w, alpha, gate)
         assert cfg.method == method
+    assert agents.METHODS == tuple(agents.config._PRESETS)  # one list: the presets'
     cfg = method_config("smerl", num_latents=3, batch_size=7)
     assert cfg.num_latents == 3 and cfg.batch_size == 7
     # paper Table 3 defaults
