@@ -14,6 +14,7 @@ import ml_collections
 
 import agents
 import tasks
+from launchers import methods
 
 BUDGETS = {
     "nav2d": 50_000,
@@ -89,12 +90,12 @@ def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
     hint = f" (or force = {alias})" if alias in conditions else ""
     raise ValueError(f"unknown evaluation condition {name!r} for {task}; valid: "
                      f"{', '.join(conditions)}{hint}")
-ALL_METHODS = tuple(agents.METHODS) + ("rarl",)
+ALL_METHODS = methods.ALL_METHODS
 
 
 def agent_config(task: str, method: str, **overrides) -> dict:
     """The agent section: the method's preset, the task's paper values, then ``overrides``."""
-    if method == "rarl":
+    if methods.get(method).family == agents.RARL:  # RARL's preset is per task (agents/rarl.py)
         return agents.rarl_config(task, **overrides).to_dict()
     values = {**TASK_AGENT[task], "max_episode_steps": EPISODE_STEPS[task], **overrides}
     return agents.method_config(method, **values).to_dict()
@@ -109,7 +110,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
     c.task = task
     c.method = method
     c.seed = 0
-    c.total_steps = BUDGETS[task] * (RARL_BUDGET_FACTOR if method == "rarl" else 1)
+    c.total_steps = BUDGETS[task] * methods.get(method).budget_factor
     c.checkpoint_every = CHECKPOINT_EVERY[task]
     c.log_every = 1_000              # env steps between progress lines / interval rows
     c.final_episodes = 10            # deterministic episodes per latent in final.json

@@ -217,6 +217,22 @@ def test_bad_train_flags_fail_cleanly(tmp_path, args, message):
     assert not (wd / "final.json").exists() and not (wd / "checkpoints").exists()
 
 
+def test_the_method_registry_is_the_one_list_of_methods():
+    import agents
+    from launchers import configs, methods
+
+    assert configs.ALL_METHODS == methods.ALL_METHODS
+    assert set(methods.ALL_METHODS) == set(agents.ALL_METHODS)
+    for name, method in methods.METHODS.items():
+        c = configs.get_config("nav2d", name)
+        assert c.method == c.agent.method == name
+        assert c.total_steps == configs.BUDGETS["nav2d"] * method.budget_factor
+        assert method.family == agents.family(name) and method.label
+    assert methods.get("rarl").budget_factor == 5 and methods.get("smerl").budget_factor == 1
+    with pytest.raises(ValueError, match="unknown method 'ppo'"):
+        methods.get("ppo")
+
+
 def test_bad_evaluate_and_report_inputs(tmp_path, trained):
     proc = launch("evaluate", f"--workdir={tmp_path}/missing", check=False)
     assert proc.returncode == 2 and "does not exist" in proc.stderr
