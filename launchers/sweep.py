@@ -265,18 +265,19 @@ def expand(blocks, seeds, *, root: str, fixed: dict | None = None,
                     for (keys, _), values in zip(axes, combo, strict=True):
                         raw.update(zip(keys, values, strict=True))
                     overrides = {**fixed, **raw}
-                    if method != "rarl" and "agent.r_sac" not in overrides and task in r_sac:
+                    config = configs.get_config(task, method)
+                    if "r_sac" in config.agent and "agent.r_sac" not in overrides \
+                            and task in r_sac:
                         overrides["agent.r_sac"] = repr(float(r_sac[task]))
                     label = f"{task}/{method}" + "".join(f" {k}={v}" for k, v in raw.items())
-                    config = configs.get_config(task, method)
                     try:
                         config = common.apply_overrides(config, overrides)
                     except common.UserError as e:
                         raise common.UserError(f"{e} (in {label})") from None
-                    if method == "smerl" and config.agent.get("r_sac") is None \
+                    if config.agent.get("gate") and config.agent.get("r_sac") is None \
                             and config.agent.get("threshold") is None:
                         raise common.UserError(
-                            f"smerl on {task} needs R_SAC: pass --r_sac=<return>, "
+                            f"{method} on {task} needs R_SAC: pass --r_sac=<return>, "
                             "--r_sac_from=<reproduce root or finished SAC run>, or "
                             "--config.agent.r_sac=<return>")
                     _check_agent_config(config, label)

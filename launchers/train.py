@@ -183,10 +183,11 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
         print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
               file=sys.stderr)
         return final
-    if config.method == "smerl" and config.agent.get("r_sac") is None \
-            and config.agent.get("threshold") is None:
-        raise common.UserError("smerl needs R_SAC: pass --config.agent.r_sac=<return of a "
-                               "trained SAC run> (launchers.reproduce measures it) or "
+    if config.agent.get("gate") and config.agent.get("r_sac") is None \
+            and config.agent.get("threshold") is None:  # the gate needs its threshold
+        raise common.UserError(f"{config.method} needs R_SAC (its gate is on): pass "
+                               "--config.agent.r_sac=<return of a trained SAC run> "
+                               "(launchers.reproduce measures it) or "
                                "--config.agent.threshold=<absolute return threshold>")
     try:
         env = runs.make_env(config, seed=int(config.seed))

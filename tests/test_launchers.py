@@ -206,6 +206,8 @@ def test_resume_after_kill_equals_straight_run(tmp_path):
     (["--task=nav2d", "--method=sac", "--config.agent.nope=1"], "unknown config key"),
     (["--task=nav2d", "--method=sac", "--config.total_steps=abc"], "is an int"),
     (["--task=nav2d", "--method=smerl"], "smerl needs R_SAC"),
+    # the gate needs R_SAC or a threshold, whatever the method is called
+    (["--task=nav2d", "--method=sac_diayn", "--config.agent.gate=True"], "sac_diayn needs R_SAC"),
     (["stray", "--task=nav2d", "--method=sac"], "unexpected arguments: stray"),
 ])
 def test_bad_train_flags_fail_cleanly(tmp_path, args, message):

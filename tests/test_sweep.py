@@ -143,6 +143,9 @@ def test_other_bad_input(tmp_path, monkeypatch):
         (dict(blocks=[(["moon"], ["sac"], [])]), "unknown task 'moon'; valid: nav2d"),
         (dict(blocks=[(["nav2d"], ["ppo"], [])]), "unknown method 'ppo'; valid: sac"),
         (dict(blocks=[(["nav2d"], ["smerl"], [])]), "smerl on nav2d needs R_SAC"),
+        # the gate asks for R_SAC, whatever the method is called
+        (dict(blocks=[(["nav2d"], ["sac_diayn"], [])], fixed={"agent.gate": "True"}),
+         "sac_diayn on nav2d needs R_SAC"),
         (dict(blocks=[(["nav2d"], ["sac"], ["agent.alpha=1"])], fixed={"agent.alpha": "2"}),
          "both fixed"),
         (dict(blocks=[(["nav2d"], ["sac"], [])], evaluate=["obstacle"]), "valid: barrier_plus"),
@@ -154,6 +157,17 @@ def test_other_bad_input(tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(common.UserError, match=r"pip install -e \.\[ray\]"):
         sweep.import_ray()
+    assert not (tmp_path / "s").exists()
+
+
+def test_r_sac_goes_to_the_configs_that_have_it_and_only_the_gate_needs_it(tmp_path):
+    out = sweep.expand([(["nav2d"], ["sac", "rarl"], [])], [0], root=str(tmp_path / "s"),
+                       r_sac={"nav2d": -7.0})
+    assert {r.method: r.overrides.get("agent.r_sac") for r in out} == {"sac": "-7.0",
+                                                                       "rarl": None}
+    ungated = sweep.expand([(["nav2d"], ["smerl"], [])], [0], root=str(tmp_path / "s"),
+                           fixed={"agent.gate": "False"})
+    assert [r.method for r in ungated] == ["smerl"]
     assert not (tmp_path / "s").exists()
 
 
