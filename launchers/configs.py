@@ -90,6 +90,13 @@ def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
     hint = f" (or force = {alias})" if alias in conditions else ""
     raise ValueError(f"unknown evaluation condition {name!r} for {task}; valid: "
                      f"{', '.join(conditions)}{hint}")
+# The level axis of each perturbation in the report's figures (a condition takes its
+# perturbation's: force_pulse and force_sustained read force's; launchers/report.py).
+PERTURBATION_XLABEL = {
+    "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
+    "motor": "motor-failure duration (steps)", "wall": "wall half-length",
+    "barrier": "barrier reach D across the start-goal line (m)",
+}
 ALL_METHODS = methods.ALL_METHODS
 
 

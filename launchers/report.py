@@ -9,6 +9,10 @@ tables with bootstrap CIs, SMERL's per-latent tables), ``robustness_*.png`` (Fig
 evaluation condition, level-means, ranks and rliable's IQM and probability of improvement in
 ``report.md`` and ``aggregate_*.json``. Runs are grouped by task, method and the config values
 that differ between them; only seeds are averaged (``--bootstrap_reps``: rliable's resamples).
+
+smerl_dmc.report draws what the run records say; ``load_run`` adds how each run is shown: its
+method's label, style and order (launchers/methods.py), each condition's level axis label
+(configs.PERTURBATION_XLABEL) and the task's path geometry (``_task_geometry``).
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import sys
 
 from absl import flags
 
-from launchers import common
+from launchers import common, configs, methods
 from smerl_dmc import report
 
 FLAGS = flags.FLAGS
@@ -37,6 +41,39 @@ def expand_runs(patterns) -> list[str]:
     if not dirs:
         raise common.UserError(f"no run directories match {', '.join(patterns)}")
     return dirs
+
+
+def condition_xlabel(name: str) -> str:
+    """The level axis of a condition: its perturbation's (``force_sustained`` -> force's,
+    ``wall_offset`` -> wall's); a name the table does not know is itself."""
+    table = configs.PERTURBATION_XLABEL
+    if name in table:
+        return table[name]
+    return table.get(name.partition("_")[0], name)
+
+
+def _task_geometry(task: str) -> tuple[bool, tuple[float, float, float, float] | None]:
+    """(planar, extent) of the task's path figures: whether its robot moves in the x-y plane
+    (paths drawn from above) and the (x0, x1, y0, y1) world window to draw. The task spec will
+    own these facts (``tasks.spec(task).planar`` / ``.extent``); until then they stand here."""
+    if task == "nav2d":
+        return True, (-1, 4.5, -1, 4.5)
+    return False, None
+
+
+def load_run(workdir: str) -> dict:
+    """``smerl_dmc.report.load_run``'s record, with how the report shows the run: its method's
+    ``method_label``, ``method_style`` and ``method_order``, ``xlabels`` of its conditions, and
+    the task's ``planar`` and ``extent``. A method the registry does not know keeps the
+    report's defaults (its name, matplotlib's style)."""
+    record = report.load_run(workdir)
+    method = methods.METHODS.get(record["method"])
+    if method is not None:
+        record.update(method_label=method.label, method_style=dict(method.style),
+                      method_order=methods.order(method.name))
+    record["xlabels"] = {c: condition_xlabel(c) for c in record["evals"]}
+    record["planar"], record["extent"] = _task_geometry(record["task"])
+    return record
 
 
 def check_run_files(workdir: str) -> None:
@@ -64,7 +101,7 @@ def make(run_dirs, out: str, *, reps: int = 2000) -> dict:
     for d in run_dirs:
         common.read_run_config(d)  # refuses foreign directories with one clear line
         check_run_files(d)
-        records.append(report.load_run(d))
+        records.append(load_run(d))
     if not any(r["evals"] for r in records):
         raise common.UserError("none of the runs has been evaluated (no eval/*.json); "
                                "run launchers.evaluate first")

@@ -2,7 +2,18 @@
 
 Inputs are *run records*: ``{"task", "method", "seed", "alpha", "eps_fraction", "label",
 "config", "evals": {condition: eval_json}, "paths": {latent: [T, 3] array} | None}``, built from
-run directories by ``load_run``. Runs are grouped by their identity (``run_groups``): task,
+run directories by ``load_run``. How a run is shown is the caller's to say, in fields it adds to
+the record (this module knows no method, task or perturbation by name):
+
+- ``method_label`` (tables and legends; default: the method's name), ``method_style``
+  (matplotlib keyword arguments of its curves; default: matplotlib's), ``method_order`` (the
+  methods' order in tables and figures; default: after every ordered method, by name);
+- ``xlabels``: ``{condition: level axis label}`` (default: the condition's name);
+- ``planar`` (the task moves in the x-y plane: paths are drawn from above, one panel per
+  recording; default False) and ``extent`` (``(x0, x1, y0, y1)`` of a planar path figure, or
+  None: matplotlib's).
+
+Runs are grouped by their identity (``run_groups``): task,
 method and every config value that differs between that method's runs except the seed and
 bookkeeping fields; only seeds are averaged. A condition is an eval file's stem (``obstacle``,
 ``force_pulse``, ``force_sustained``, ``motor``, ``wall``; older runs' ``force``), written
@@ -15,9 +26,9 @@ markdown and JSON under ``out``):
 - ``latents_<task>_<perturbation>_<run>.md``: per-latent selection means per level with the
   selected latent marked (Tables 4-9);
 - ``suboptimality_<task>_<perturbation>.png`` (Figure 8): where the evaluation carries the exact
-  ``reference_returns`` of its level grid (the nav2d barrier), every method's reported return
-  against the exact cost of passing each level, R_M(π*_M) − R_M(π*_M′), in units of SMERL's ε,
-  with the ε-ball's edge marked (``passing_cost_plot``); elsewhere
+  ``reference_returns`` of its level grid (an exactly solvable task), every method's reported
+  return against the exact cost of passing each level, R_M(π*_M) − R_M(π*_M′), in units of
+  SMERL's ε, with the ε-ball's edge marked (``passing_cost_plot``); elsewhere
   SMERL's reported return against the sub-optimality of the selected latent on the unperturbed
   task, max_z R(z) − R(selected), a proxy for that quantity;
 - ``sensitivity_<task>_<perturbation>[_<method>]_{alpha,eps}.png``: curves per α (the other
@@ -42,24 +53,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
-METHOD_LABELS = {
-    "sac": "SAC (1 Policy)",
-    "sac_k": "SAC (5 Policies)",
-    "diayn": "DIAYN",
-    "sac_diayn": "SAC+DIAYN",
-    "smerl": "SMERL",
-    "rarl": "RARL",
-}
-METHOD_STYLE = {  # official plotting script's markers; SMERL black and thick
-    "sac": dict(marker="o"), "sac_k": dict(marker="^"), "diayn": dict(marker="+"),
-    "sac_diayn": dict(marker="D"), "smerl": dict(marker="x", color="black", linewidth=2.5),
-    "rarl": dict(marker="s"),
-}
-PERTURBATION_XLABEL = {
-    "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
-    "motor": "motor-failure duration (steps)", "wall": "wall half-length",
-    "barrier": "barrier reach D across the start-goal line (m)",
-}
+# Where a run record does not say its method's place (``method_order``): after every ordered one.
+_UNORDERED = float("inf")
 
 
 def condition_label(name: str) -> str:
@@ -67,13 +62,6 @@ def condition_label(name: str) -> str:
     ``force (pulse)``; a plain perturbation name (``obstacle``, an old ``force``) is itself."""
     base, sep, variant = name.partition("_")
     return f"{base} ({variant.replace('_', ' ')})" if sep and base and variant else name
-
-
-def condition_xlabel(name: str) -> str:
-    """The level axis of a condition: its perturbation's (``force_sustained`` -> force's)."""
-    if name in PERTURBATION_XLABEL:
-        return PERTURBATION_XLABEL[name]
-    return PERTURBATION_XLABEL.get(name.partition("_")[0], name)
 
 
 def load_run(workdir: str) -> dict:
@@ -166,7 +154,7 @@ def run_summary_table(runs: Iterable[dict]) -> str:
              "gate: fraction of those episodes with the gate open (SMERL's threshold reached)",
              "", "| run | threshold | latent | det. | stoch. | train | gate |",
              "|---|---|---|---|---|---|---|"]
-    for r in sorted(runs, key=lambda r: (r["task"], _method_rank(r["method"]), r["label"])):
+    for r in sorted(runs, key=lambda r: (r["task"], _method_order(r), r["label"])):
         final, training = r.get("final") or {}, r.get("training") or {}
         det = final.get("latent_returns") or []
         sto = final.get("stochastic_returns") or []
@@ -185,9 +173,10 @@ def run_summary_table(runs: Iterable[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _method_rank(method: str) -> int:
-    known = list(METHOD_LABELS)
-    return known.index(method) if method in known else len(known)
+def _method_order(record: dict) -> float:
+    """A run record's or run group's ``method_order`` (``_UNORDERED`` where it has none)."""
+    order = record.get("method_order")
+    return _UNORDERED if order is None else order
 
 
 def bootstrap_ci(values: Sequence[float], *, n_boot: int = 2000, level: float = 0.95,
@@ -234,7 +223,7 @@ def _identity_fields(run: dict) -> dict:
     """The run's config, flattened to dotted keys, without the keys that never tell runs apart
     (``IDENTITY_IGNORED``, path-like keys, and R_SAC/threshold of an ungated method)."""
     flat = _flatten(run.get("config") or {})
-    gated = flat.get("agent.gate", run["method"] == "smerl")
+    gated = flat.get("agent.gate", False)
     out = {}
     for k, v in flat.items():
         last = k.rsplit(".", 1)[-1]
@@ -309,7 +298,7 @@ def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
                     raise ValueError(f"{r['workdir']} and {seen[r['seed']]} are the same run "
                                      f"(task, method, config and seed {r['seed']})")
                 seen[r["seed"]] = r["workdir"]
-            name = METHOD_LABELS.get(method, method)
+            name = rs[0].get("method_label") or method
             if len(members) > 1:
                 gid = method + "[" + ",".join(f"{k}={format_value(v)}"
                                               for k, v in ident.items()) + "]"
@@ -321,17 +310,20 @@ def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
             groups.append({"id": gid, "task": t, "method": method,
                            "identity": {k: (None if v is _ABSENT else v)
                                         for k, v in ident.items()},
-                           "label": label,
+                           "label": label, "method_label": name,
+                           "method_style": dict(rs[0].get("method_style") or {}),
+                           "method_order": rs[0].get("method_order"),
                            "runs": sorted(group_runs, key=lambda r: r["seed"])})
-    return sorted(groups, key=lambda g: (g["task"], _method_rank(g["method"]), g["method"],
+    return sorted(groups, key=lambda g: (g["task"], _method_order(g), g["method"],
                                          [_sort_value(v) for v in g["identity"].values()]))
 
 
 def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
     """{group id: {"label", "method", "identity", "levels", "per_seed" [S, L], "mean", "std",
-    "ci_lo", "ci_hi", "seeds", "workdirs"}}: per run group (``run_groups``) holding an
-    evaluation of ``perturbation``, its seeds' reported returns and their statistics (only
-    seeds are averaged), in the groups' order."""
+    "ci_lo", "ci_hi", "seeds", "workdirs", "method_label", "method_style", "xlabel"}}: per run
+    group (``run_groups``) holding an evaluation of ``perturbation``, its seeds' reported returns
+    and their statistics (only seeds are averaged), in the groups' order; ``xlabel`` is the
+    level axis label of ``perturbation`` (the runs' ``xlabels``, else its name)."""
     runs = list(runs)
     out = {}
     for g in run_groups(runs, task):
@@ -356,8 +348,16 @@ def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
             "std": per_seed.std(axis=0),  # ddof=0 like the official plots
             "ci_lo": np.array([c[0] for c in cis]),
             "ci_hi": np.array([c[1] for c in cis]),
+            "method_label": g["method_label"],
+            "method_style": g["method_style"],
+            "xlabel": (rs[0].get("xlabels") or {}).get(perturbation, perturbation),
         }
     return out
+
+
+def _xlabel(agg: dict, perturbation: str) -> str:
+    """The level axis label of the groups' condition (``aggregate``'s ``xlabel``)."""
+    return next((a["xlabel"] for a in agg.values()), perturbation)
 
 
 def _common_levels(agg: dict, what: str) -> list:
@@ -520,7 +520,7 @@ def aggregate_json(agg: dict, stats: dict | None) -> dict:
 def _style(agg: dict, gid: str) -> dict:
     """The method's marker; its colour and width only when it is the method's one group."""
     method = agg[gid]["method"]
-    style = dict(METHOD_STYLE.get(method, {}))
+    style = dict(agg[gid].get("method_style") or {})
     if sum(a["method"] == method for a in agg.values()) > 1:
         style.pop("color", None)
         style.pop("linewidth", None)
@@ -623,7 +623,7 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
 
     fig, ax = plt.subplots(figsize=(6, 4))
     _curves(ax, agg)
-    ax.set_xlabel(condition_xlabel(perturbation))
+    ax.set_xlabel(_xlabel(agg, perturbation))
     return _save_curves(fig, ax, f"{task} + {condition_label(perturbation)}", path, 8)
 
 
@@ -722,10 +722,10 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
                 fixed = ", ".join(
                     f"{IDENTITY_SHORT.get(k, k.removeprefix('agent.'))}={format_value(v)}"
                     for k, v in mine[gids[0]]["identity"].items() if k != key)
-                ax.set_title(f"{METHOD_LABELS.get(method, method)} {task} + "
+                ax.set_title(f"{mine[gids[0]]['method_label']} {task} + "
                              f"{condition_label(perturbation)}" + (f", {fixed}" if fixed else ""),
                              fontsize=9)
-                ax.set_xlabel(condition_xlabel(perturbation))
+                ax.set_xlabel(_xlabel(agg, perturbation))
                 ax.set_ylabel("episode return (selected latent)")
                 ax.legend(fontsize=8)
             fig.tight_layout()
@@ -739,10 +739,11 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
 
 
 def paths_plot(run: dict, path: str) -> str | None:
-    """Each latent's path: planar tasks get one panel per recording (the training task first),
-    world axes, the perturbation's boxes filled where they are and, on the training-task panel,
-    the first perturbed recording's boxes dashed (where they would stand); other tasks one
-    panel of torso height against x."""
+    """Each latent's path: planar tasks (the record's ``planar``) get one panel per recording
+    (the training task first), world axes (the record's ``extent``, where it gives one), the
+    perturbation's boxes filled where they are and, on the training-task panel, the first
+    perturbed recording's boxes dashed (where they would stand); other tasks one panel of torso
+    height against x."""
     recordings = run.get("recordings") or (
         [{"name": "train", "level": None, "paths": run["paths"], "outlines": []}]
         if run.get("paths") else [])
@@ -756,7 +757,8 @@ def paths_plot(run: dict, path: str) -> str | None:
 
     from smerl_dmc.recording import latent_color
 
-    planar = run["task"] == "nav2d"
+    planar = bool(run.get("planar", False))
+    extent = run.get("extent")
     if not planar:
         recordings = recordings[:1]
     n = len(recordings)
@@ -778,8 +780,9 @@ def paths_plot(run: dict, path: str) -> str | None:
             first = next(iter(rec["paths"].values()))
             ax.plot(first[0, 0], first[0, 1], "ks")
             ax.set_aspect("equal")
-            ax.set_xlim(-1, 4.5)
-            ax.set_ylim(-1, 4.5)
+            if extent is not None:
+                ax.set_xlim(extent[0], extent[1])
+                ax.set_ylim(extent[2], extent[3])
         where = "training task" if rec["name"] == "train" else rec["name"].replace("_", " ")
         ax.set_title(f"{run['label']}: {where}", fontsize=9)
         ax.set_xlabel("x")

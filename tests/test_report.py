@@ -1,4 +1,8 @@
-"""Report: from synthetic run directories, PNGs and tables exist, numbers equal the inputs."""
+"""Report: from synthetic run directories, PNGs and tables exist, numbers equal the inputs.
+
+Run records are loaded as launchers.report loads them (``shown``: with the registry's labels,
+styles and order, the conditions' axis labels and the task's geometry), except where a test
+checks smerl_dmc.report's own defaults."""
 
 import json
 import os
@@ -6,7 +10,11 @@ import os
 import numpy as np
 import pytest
 
+from launchers import configs, methods
+from launchers import report as launchers_report
 from smerl_dmc import report
+
+shown = launchers_report.load_run
 
 LEVELS = [0.0, 0.1, 0.2]
 
@@ -52,7 +60,7 @@ def runs(tmp_path):
         dirs.append(write_run(tmp_path / "runs", f"nav2d-smerl-a{alpha}", task="nav2d",
                               method="smerl", seed=0, reported=[1.0, 2.0, 3.0],
                               select_means=[[0.0] * 5] * 3, alpha=alpha, perturbation="wall"))
-    return [report.load_run(d) for d in dirs]
+    return [shown(d) for d in dirs]
 
 
 def test_tables_equal_input_means_and_figures_exist(runs, tmp_path):
@@ -123,16 +131,21 @@ def test_force_conditions_and_old_force_files_are_labelled_and_loaded(tmp_path):
         json.dump(ev, f)
     old = write_run(root, "cheetah-smerl-s1", task="cheetah_goal", method="smerl", seed=1,
                     reported=[4.0, 5.0, 6.0], select_means=[[0.0] * 5] * 3, perturbation="force")
-    runs = [report.load_run(d) for d in (new, old)]
+    runs = [shown(d) for d in (new, old)]
     assert set(runs[0]["evals"]) == {"force_pulse", "force_sustained"}
     assert set(runs[1]["evals"]) == {"force"}
     assert report.condition_label("force_pulse") == "force (pulse)"
     assert report.condition_label("force_sustained") == "force (sustained)"
     assert report.condition_label("force") == "force"
     assert report.condition_label("obstacle") == "obstacle"
-    assert report.condition_xlabel("force_sustained") == report.PERTURBATION_XLABEL["force"]
-    assert report.condition_xlabel("wall") == report.PERTURBATION_XLABEL["wall"]
-    assert report.condition_xlabel("unknown_thing") == "unknown_thing"
+    xlabel = launchers_report.condition_xlabel
+    assert xlabel("force_sustained") == configs.PERTURBATION_XLABEL["force"]
+    assert xlabel("wall") == xlabel("wall_offset") == configs.PERTURBATION_XLABEL["wall"]
+    assert xlabel("unknown_thing") == "unknown_thing"
+    assert runs[0]["xlabels"] == {c: configs.PERTURBATION_XLABEL["force"]
+                                  for c in ("force_pulse", "force_sustained")}
+    assert report.aggregate(runs, "cheetah_goal", "force_sustained")["smerl"]["xlabel"] \
+        == configs.PERTURBATION_XLABEL["force"]
     out = tmp_path / "report"
     written = report.make_report(runs, str(out), reps=50)
     names = {os.path.basename(p) for p in written["png"]}
@@ -171,7 +184,7 @@ def test_exact_passing_costs_become_the_figure8_axis_in_units_of_epsilon(tmp_pat
         cfg["agent"].update(r_sac=-8.0, eps_fraction=0.05)
         json.dump(cfg, open(cfg_path, "w"))
         dirs.append(wd)
-    runs = [report.load_run(d) for d in dirs]
+    runs = [shown(d) for d in dirs]
     np.testing.assert_allclose(report.passing_costs(runs, "nav2d", "barrier_plus"),
                                [0.1, 0.5, 1.0])
     eps, threshold = report.epsilon(runs, "nav2d")
@@ -201,7 +214,7 @@ def test_planar_paths_figure_draws_the_recorded_boxes(tmp_path):
              level=np.array(0.0))
     np.savez(rec / "barrier_plus_0.1.paths.npz", latent_0=path, outline_0=square,
              condition=np.array("barrier_plus"), level=np.array(0.1))
-    run = report.load_run(str(tmp_path / "run"))
+    run = shown(str(tmp_path / "run"))
     assert [r["name"] for r in run["recordings"]] == ["train", "barrier_plus_0.1"]
     np.testing.assert_array_equal(run["recordings"][1]["outlines"][0], square)
     assert run["recordings"][1]["level"] == 0.1
@@ -231,7 +244,7 @@ def _records(tmp_path, specs, perturbation="obstacle", task="cheetah_goal"):
                               reported=reported, select_means=[[float(z) for z in range(k)]] * 3,
                               perturbation=perturbation, agent=agent,
                               config=config[0] if config else None))
-    return [report.load_run(d) for d in dirs]
+    return [shown(d) for d in dirs]
 
 
 def test_grouping_keeps_sweep_points_apart_and_averages_only_seeds(tmp_path):
@@ -384,3 +397,32 @@ def test_figure6_draws_alpha_and_eps_curves_of_the_smerl_sweep(tmp_path):
     names = {os.path.basename(p) for p in written["png"]}
     assert {"sensitivity_cheetah_goal_force_pulse_alpha.png",
             "sensitivity_cheetah_goal_force_pulse_eps.png"} <= names
+
+
+def test_records_say_how_runs_are_shown_and_the_report_defaults_without_them(tmp_path):
+    """launchers.report fills label, style, order, axis labels and geometry from the method
+    registry and its tables; a record without them is drawn with neutral defaults: the method's
+    name, matplotlib's style, the condition's name, and no planar geometry."""
+    specs = [("a-s0", "smerl", 0, [1.0, 2.0, 3.0], {}), ("b-s0", "sac", 0, [0.0] * 3, {})]
+    filled = _records(tmp_path / "filled", specs, task="nav2d")
+    assert [(r["method_label"], r["method_order"]) for r in filled] == [
+        (methods.get(m).label, methods.order(m)) for m in ("smerl", "sac")]
+    assert filled[0]["method_style"] == methods.get("smerl").style
+    assert filled[0]["planar"] and filled[0]["extent"] == (-1, 4.5, -1, 4.5)
+    assert launchers_report._task_geometry("cheetah_goal") == (False, None)
+    agg = report.aggregate(filled, "nav2d", "obstacle")
+    assert list(agg) == ["sac", "smerl"]  # the registry's order
+    assert agg["smerl"]["method_style"] == methods.get("smerl").style
+    assert agg["smerl"]["xlabel"] == configs.PERTURBATION_XLABEL["obstacle"]
+
+    raw = [report.load_run(r["workdir"]) for r in filled]
+    assert not {"method_label", "method_style", "method_order", "xlabels", "planar"} & set(raw[0])
+    agg = report.aggregate(raw, "nav2d", "obstacle")
+    assert [(g, a["label"], a["method_style"], a["xlabel"]) for g, a in agg.items()] == [
+        ("sac", "sac", {}, "obstacle"), ("smerl", "smerl", {}, "obstacle")]  # by name
+    # any method, labelled and ordered by its record
+    custom = [{**r, "method_label": f"M{i}", "method_order": -i} for i, r in enumerate(raw)]
+    agg = report.aggregate(custom, "nav2d", "obstacle")
+    assert [(g, a["label"]) for g, a in agg.items()] == [("sac", "M1"), ("smerl", "M0")]
+    written = report.make_report(raw, str(tmp_path / "out"), reps=20)
+    assert written["png"]
