@@ -18,8 +18,7 @@ import ml_collections
 
 import agents
 import tasks
-
-RARL_BUDGET_FACTOR = 5  # the paper trains RARL for 5x the env steps of SAC
+from launchers import methods
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,7 +28,8 @@ class Protocol:
     ``tasks.spec(task)``; adding a task touches its task module and one row here.
 
     Fields:
-      budget: env steps of training (SAC, SMERL, ...; RARL trains ``RARL_BUDGET_FACTOR`` x).
+      budget: env steps of training (SAC, SMERL, ...; a method may train a multiple of it,
+        its ``budget_factor`` in launchers/methods.py: RARL 5x).
       checkpoint_every: env steps between checkpoints.
       eval_conditions: condition name -> (perturbation, tasks.load options). Each condition is
         evaluated over the perturbation's level grid into eval/<name>.json; reproduce and
@@ -124,12 +124,21 @@ def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
     hint = f" (or force = {alias})" if alias in conditions else ""
     raise ValueError(f"unknown evaluation condition {name!r} for {task}; valid: "
                      f"{', '.join(conditions)}{hint}")
-ALL_METHODS = tuple(agents.METHODS) + ("rarl",)
+
+
+# The level axis of each perturbation in the report's figures (a condition takes its
+# perturbation's: force_pulse and force_sustained read force's; launchers/report.py).
+PERTURBATION_XLABEL = {
+    "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
+    "motor": "motor-failure duration (steps)", "wall": "wall half-length",
+    "barrier": "barrier reach D across the start-goal line (m)",
+}
+ALL_METHODS = methods.ALL_METHODS
 
 
 def agent_config(task: str, method: str, **overrides) -> dict:
     """The agent section: the method's preset, the task's paper values, then ``overrides``."""
-    if method == "rarl":
+    if methods.get(method).family == agents.RARL:  # RARL's preset is per task (agents/rarl.py)
         return agents.rarl_config(
             task, adversary_bound=tasks.spec(task).robot("dm").adversary.bound,
             max_episode_steps=EPISODE_STEPS[task], **overrides).to_dict()
@@ -146,7 +155,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
     c.task = task
     c.method = method
     c.seed = 0
-    c.total_steps = BUDGETS[task] * (RARL_BUDGET_FACTOR if method == "rarl" else 1)
+    c.total_steps = BUDGETS[task] * methods.get(method).budget_factor
     c.checkpoint_every = PROTOCOLS[task].checkpoint_every
     c.log_every = 1_000              # env steps between progress lines / interval rows
     c.final_episodes = 10            # deterministic episodes per latent in final.json

@@ -206,6 +206,8 @@ def test_resume_after_kill_equals_straight_run(tmp_path):
     (["--task=nav2d", "--method=sac", "--config.agent.nope=1"], "unknown config key"),
     (["--task=nav2d", "--method=sac", "--config.total_steps=abc"], "is an int"),
     (["--task=nav2d", "--method=smerl"], "smerl needs R_SAC"),
+    # the gate needs R_SAC or a threshold, whatever the method is called
+    (["--task=nav2d", "--method=sac_diayn", "--config.agent.gate=True"], "sac_diayn needs R_SAC"),
     (["stray", "--task=nav2d", "--method=sac"], "unexpected arguments: stray"),
 ])
 def test_bad_train_flags_fail_cleanly(tmp_path, args, message):
@@ -215,6 +217,22 @@ def test_bad_train_flags_fail_cleanly(tmp_path, args, message):
     lines = [line for line in proc.stderr.strip().splitlines() if line]
     assert lines[-1].startswith("error: ") and message in lines[-1], proc.stderr
     assert not (wd / "final.json").exists() and not (wd / "checkpoints").exists()
+
+
+def test_the_method_registry_is_the_one_list_of_methods():
+    import agents
+    from launchers import configs, methods
+
+    assert configs.ALL_METHODS == methods.ALL_METHODS
+    assert set(methods.ALL_METHODS) == set(agents.ALL_METHODS)
+    for name, method in methods.METHODS.items():
+        c = configs.get_config("nav2d", name)
+        assert c.method == c.agent.method == name
+        assert c.total_steps == configs.BUDGETS["nav2d"] * method.budget_factor
+        assert method.family == agents.family(name) and method.label
+    assert methods.get("rarl").budget_factor == 5 and methods.get("smerl").budget_factor == 1
+    with pytest.raises(ValueError, match="unknown method 'ppo'"):
+        methods.get("ppo")
 
 
 def test_bad_evaluate_and_report_inputs(tmp_path, trained):
