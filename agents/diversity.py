@@ -46,31 +46,6 @@ _STRUCTURAL = ("num_latents", "hidden_sizes", "discriminator_hidden_sizes", "obs
                "discriminator_keys")
 
 
-def _obs_layout(observation_spec, policy_keys, discriminator_keys):
-    """Key order of the flattened observation and the discriminator's column indices."""
-    if isinstance(observation_spec, Mapping):
-        spec_map = dict(observation_spec)
-    else:
-        spec_map = {"observation": observation_spec}
-    available = list(spec_map)
-    policy_keys = tuple(available) if policy_keys is None else tuple(policy_keys)
-    discriminator_keys = policy_keys if discriminator_keys is None else tuple(discriminator_keys)
-    for key in (*policy_keys, *discriminator_keys):
-        if key not in spec_map:
-            raise ValueError(f"unknown observation key {key!r}; the environment's observation "
-                             f"keys are: {', '.join(available)}")
-    keys = list(policy_keys) + [k for k in discriminator_keys if k not in policy_keys]
-    sizes = {k: int(np.prod(spec_map[k].shape, dtype=np.int64)) for k in keys}
-    offsets, start = {}, 0
-    for k in keys:
-        offsets[k] = start
-        start += sizes[k]
-    policy_dim = sum(sizes[k] for k in policy_keys)
-    disc_cols = np.concatenate([np.arange(offsets[k], offsets[k] + sizes[k])
-                                for k in discriminator_keys]).astype(np.int64)
-    return keys, sizes, start, policy_dim, disc_cols, isinstance(observation_spec, Mapping)
-
-
 class LatentPolicy:
     """An actor pinned to one latent (Acme convention; ``observe*`` and ``update`` are no-ops)."""
 
@@ -116,7 +91,7 @@ class DiversityAgent:
 
         # ---- observation / action layout --------------------------------------------------
         (self._keys, self._key_sizes, self.observation_size, self._policy_dim, disc_cols,
-         self._dict_obs) = _obs_layout(observation_spec, cfg.observation_keys,
+         self._dict_obs) = observations.layout(observation_spec, cfg.observation_keys,
                                        cfg.discriminator_keys)
         self._disc_all = (len(disc_cols) == self.observation_size
                           and np.array_equal(disc_cols, np.arange(self.observation_size)))
@@ -276,8 +251,7 @@ class DiversityAgent:
         }
         if self._train_discriminator and len(idx):
             with torch.no_grad(), self._autocast():
-                rows = self.buffer.data[idx]
-                next_obs = rows[:, self.buffer._next_obs]
+                next_obs = self.buffer.next_observations(idx)
                 z = torch.full((len(idx),), self._latent, dtype=torch.int64, device=self.device)
                 logits = self.discriminator(self._disc_input(next_obs))
                 log_q = F.log_softmax(logits, -1)[:, self._latent]

@@ -192,20 +192,6 @@ def rarl_config(task: str, *, adversary_bound: float, max_episode_steps: int,
                          "max_episode_steps": max_episode_steps, **overrides})
 
 
-def _obs_layout(observation_spec, keys):
-    """(keys in order, their flat sizes, total size, whether observations are dicts)."""
-    if not isinstance(observation_spec, Mapping):
-        return (), {}, int(np.prod(observation_spec.shape, dtype=np.int64)), False
-    available = list(observation_spec)
-    keys = tuple(available) if keys is None else tuple(keys)
-    for key in keys:
-        if key not in observation_spec:
-            raise ValueError(f"unknown observation key {key!r}; the environment's observation "
-                             f"keys are: {', '.join(available)}")
-    sizes = {k: int(np.prod(observation_spec[k].shape, dtype=np.int64)) for k in keys}
-    return keys, sizes, sum(sizes.values()), True
-
-
 class _Batch:
     """The on-policy batch being collected: ``batch_size`` preallocated rows, ``n`` filled."""
 
@@ -303,8 +289,8 @@ class RarlAgent:
         self.adversary_action_size = adv_dim
 
         # ---- layout -------------------------------------------------------------------------
-        (self._keys, self._key_sizes, self.observation_size,
-         self._dict_obs) = _obs_layout(env.observation_spec(), cfg.observation_keys)
+        (self._keys, self._key_sizes, self.observation_size, _, _,
+         self._dict_obs) = observations.layout(env.observation_spec(), cfg.observation_keys)
         self._action_spec = action_spec
         self.action_size = int(np.prod(action_spec.shape, dtype=np.int64))
         self._low = np.broadcast_to(action_spec.minimum, action_spec.shape).astype(np.float64)

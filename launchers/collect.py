@@ -17,6 +17,7 @@ from __future__ import annotations
 import filecmp
 import glob
 import gzip
+import io
 import os
 import shutil
 import sys
@@ -24,6 +25,7 @@ import sys
 from absl import flags
 
 from launchers import common
+from smerl_dmc import files
 
 FLAGS = flags.FLAGS
 
@@ -36,26 +38,24 @@ ROOT_DIRS = ("logs", "report")
 def _copy(src: str, dst: str) -> bool:
     if os.path.exists(dst) and filecmp.cmp(src, dst, shallow=False):
         return False
-    os.makedirs(os.path.dirname(dst), exist_ok=True)
-    tmp = dst + ".tmp"
-    shutil.copyfile(src, tmp)
-    os.replace(tmp, dst)
+    with files.atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
     return True
 
 
 def _gzip(src: str, dst: str) -> bool:
     """Compresses ``src`` to ``dst`` (mtime 0 in the header, so the bytes depend on the content
     only and an unchanged file is not rewritten)."""
-    with open(src, "rb") as f:
-        data = f.read()
-    tmp = dst + ".tmp"
-    with open(tmp, "wb") as raw, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0,
-                                                filename="") as z:
-        z.write(data)
-    if os.path.exists(dst) and filecmp.cmp(tmp, dst, shallow=False):
-        os.unlink(tmp)
-        return False
-    os.replace(tmp, dst)
+    raw = io.BytesIO()
+    with open(src, "rb") as f, gzip.GzipFile(fileobj=raw, mode="wb", mtime=0, filename="") as z:
+        z.write(f.read())
+    data = raw.getvalue()
+    if os.path.exists(dst):
+        with open(dst, "rb") as f:
+            if f.read() == data:
+                return False
+    with files.atomic_open(dst, "wb") as f:
+        f.write(data)
     return True
 
 

@@ -17,7 +17,7 @@ from absl import flags
 
 import tasks
 from launchers import common, configs, runs
-from smerl_dmc import recording
+from smerl_dmc import files, recording
 
 FLAGS = flags.FLAGS
 
@@ -69,15 +69,14 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
                     "perturbation": perturbation, "condition": condition, "level": level,
                     "options": dict(options), "workdir": workdir})
     paths = out[:-4] + ".paths.npz" if out.endswith(".rrd") else out + ".paths.npz"
-    tmp = paths + ".tmp.npz"
     # (2D tasks) the outlines of the perturbation's boxes, world xy: the report draws them
     outlines = rollouts[0].wall_outlines if rollouts else []
-    np.savez(tmp, **{f"latent_{r.latent}": r.body_xyz for r in rollouts},
-             **{f"outline_{i}": o for i, o in enumerate(outlines)},
-             returns=np.array([r.task_return for r in rollouts]),
-             condition=np.array("train" if condition is None else condition),
-             level=np.array(float(level)))
-    os.replace(tmp, paths)
+    with files.atomic_open(paths, "wb") as f:
+        np.savez(f, **{f"latent_{r.latent}": r.body_xyz for r in rollouts},
+                 **{f"outline_{i}": o for i, o in enumerate(outlines)},
+                 returns=np.array([r.task_return for r in rollouts]),
+                 condition=np.array("train" if condition is None else condition),
+                 level=np.array(float(level)))
     for r in rollouts:
         print(f"  z={r.latent}: {r.num_steps} steps, return {r.task_return:.2f}", file=sys.stderr)
     print(f"wrote {out}; open it with: rerun {out}", file=sys.stderr)

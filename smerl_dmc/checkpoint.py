@@ -95,38 +95,16 @@ class _Writer:
 
 
 def save(path: str | os.PathLike, state: dict) -> None:
-    """Atomically write ``state`` to ``path`` (parent directories are created)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
+    """Atomically and durably write ``state`` to ``path`` (parent directories are created)."""
     payload = {"format": FORMAT, "version": VERSION, "state": _encode(state)}
-    fd, tmp = files.temp_beside(path)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            writer = _Writer(f)
-            try:
-                torch.save(payload, writer)
-            except RuntimeError:
-                if writer.error is not None:  # torch hides a failed write (a full disk) in an
-                    raise writer.error from None  # obscure RuntimeError: raise the OSError
-                raise
-            f.flush()
-            os.fsync(f.fileno())
-        files.fault_point()
-        os.replace(tmp, path)
-    except BaseException as err:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        if isinstance(err, OSError) and err.strerror:  # name the checkpoint, not the temp file
-            raise OSError(err.errno, err.strerror, str(path)) from None
-        raise
-    try:  # make the rename itself durable
-        dir_fd = os.open(path.parent, os.O_RDONLY)
+    with files.atomic_open(path, "wb", durable=True) as f:
+        writer = _Writer(f)
         try:
-            os.fsync(dir_fd)
-        finally:
-            os.close(dir_fd)
-    except OSError:
-        pass
+            torch.save(payload, writer)
+        except RuntimeError:
+            if writer.error is not None:  # torch hides a failed write (a full disk) in an
+                raise writer.error from None  # obscure RuntimeError: raise the OSError
+            raise
 
 
 def _load_failure(err: BaseException) -> str:

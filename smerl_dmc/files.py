@@ -1,7 +1,9 @@
-"""Files of a run directory: temporary files for atomic writes, and what a killed writer leaves.
+"""Files of a run directory: atomic writes, and what a killed writer leaves.
 
-Every atomic write in smerl_dmc and the launchers writes ``.<name>.<random>.tmp`` beside its
-target and renames it over the target. ``temp_beside(path)`` creates that file with the
+Every atomic write in smerl_dmc and the launchers goes through ``atomic_path`` (a writer that
+needs a file name, e.g. rerun's) or ``atomic_open`` (a file object): the content is written to
+``.<name>.<random>.tmp`` beside its target and renamed over the target, so a reader sees the old
+file or the new one, never half of one. ``temp_beside(path)`` creates that file with the
 permissions a plain ``open(path, "w")`` would give (``0o666 & ~umask``; ``tempfile.mkstemp``
 alone gives 0600 whatever the umask). A writer killed between the two steps leaves the temporary
 file behind; ``remove_stale_temps(directory)`` deletes them (the training launcher does so on
@@ -14,9 +16,12 @@ temporary file and renaming it, so that a kill lands inside the write. It is uns
 
 from __future__ import annotations
 
+import contextlib
 import os
 import tempfile
 import time
+from collections.abc import Iterator
+from typing import IO
 
 TEMP_SUFFIX = ".tmp"
 FAULT_SLEEP_ENV = "SMERL_DMC_FAULT_SLEEP_IN_WRITE"
@@ -77,3 +82,51 @@ def fault_point() -> None:
     value = os.environ.get(FAULT_SLEEP_ENV)
     if value:
         time.sleep(float(value))
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[str]:
+    """Yields the name of a new temporary file beside ``path`` (parent directories are created)
+    for the block to write; when the block ends normally the file is renamed over ``path``, when
+    it raises the file is removed. ``durable``: fsync the file and, after the rename, its
+    directory (a checkpoint survives a power cut). An OSError names ``path``, not the temp."""
+    path = os.path.abspath(os.fspath(path))
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = temp_beside(path)
+    os.close(fd)
+    try:
+        yield tmp
+        if durable:
+            fd = os.open(tmp, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fault_point()
+        os.replace(tmp, path)
+    except BaseException as err:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        if isinstance(err, OSError) and err.strerror:
+            raise OSError(err.errno, err.strerror, path) from None
+        raise
+    if durable:  # make the rename itself durable
+        try:
+            dir_fd = os.open(os.path.dirname(path), os.O_RDONLY)
+        except OSError:
+            return
+        try:
+            os.fsync(dir_fd)
+        except OSError:
+            pass
+        finally:
+            os.close(dir_fd)
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "w", *, newline: str | None = None,
+                durable: bool = False) -> Iterator[IO]:
+    """``atomic_path`` with the temporary file open in ``mode`` ("w" or "wb")."""
+    with atomic_path(path, durable=durable) as tmp:
+        with open(tmp, mode, newline=newline) as f:
+            yield f

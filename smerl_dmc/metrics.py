@@ -98,18 +98,9 @@ class CsvLogger:
         self._rewrite(keep, self.fieldnames)
 
     def _rewrite(self, rows: list[Mapping], fieldnames: list[str]) -> None:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = files.temp_beside(self.path)
-        try:
-            with os.fdopen(fd, "w", newline="") as f:
-                writer = csv.writer(f)
-                writer.writerow(fieldnames)
-                for r in rows:
-                    writer.writerow([r.get(key, "") for key in fieldnames])
-            files.fault_point()
-            os.replace(tmp, self.path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with files.atomic_open(self.path, "w", newline="") as f:
+            writer = csv.writer(f)
+            writer.writerow(fieldnames)
+            for r in rows:
+                writer.writerow([r.get(key, "") for key in fieldnames])
         self.fieldnames = list(fieldnames)

@@ -36,10 +36,11 @@ Step 0 is the state after reset (reward 0); step t ≥ 1 is the state after the 
 from __future__ import annotations
 
 import dataclasses
-import os
 from typing import Any
 
 import numpy as np
+
+from smerl_dmc import files
 
 # mjtGeom
 _PLANE, _SPHERE, _CAPSULE, _ELLIPSOID, _CYLINDER, _BOX, _MESH = 0, 2, 3, 4, 5, 6, 7
@@ -310,77 +311,55 @@ def write_recording(path: str, rollouts: list[Rollout], *, dt: float,
     if not rollouts:
         raise ValueError("no rollouts to record")
     planar = rollouts[0].planar_xy
-    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
-    tmp = f"{path}.tmp-{os.getpid()}"
     bp = blueprint([r.latent for r in rollouts], planar_xy=planar,
                    torso_starts=[r.body_xyz[0] for r in rollouts],
                    bounds=screen_bounds(rollouts) if planar else None)
-    with rr.RecordingStream("smerl_dmc", recording_id=recording_id) as rec:
-        rec.save(tmp, default_blueprint=bp)
-        rec.set_log_time_enabled(False)
-        if properties:
-            rec.send_property("run", rr.AnyValues(**{k: str(v) for k, v in properties.items()}))
-        for ro in rollouts:
-            k = ro.latent
-            color = latent_color(k)
-            T = len(ro.reward)
-            idx = [rr.TimeColumn("step", sequence=np.arange(T)),
-                   rr.TimeColumn("sim_time", duration=np.arange(T) * dt)]
-            base = f"/latent_{k}"
-            rec.log(f"{base}/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-            for g, name in enumerate(ro.geom_names):
-                ent = f"{base}/world/{name}"
-                rec.log(ent, _shape_archetype(rr, int(ro.geom_types[g]), ro.geom_sizes[g],
-                                              ro.geom_rgba[g]), static=True)
-                rec.send_columns(ent, idx, rr.Transform3D.columns(
-                    translation=ro.geom_xpos[:, g], quaternion=ro.geom_xquat[:, g]))
-            rec.log(f"{base}/world/path", rr.LineStrips3D([ro.body_xyz], colors=[color]),
-                    static=True)
-            # The torso as a moving frame (what the 3D view's eye tracks) with a point at it.
-            rec.log(f"{base}/world/body", rr.Points3D([[0.0, 0.0, 0.0]], radii=[0.05],
-                                                      colors=[color]), static=True)
-            rec.send_columns(f"{base}/world/body", idx,
-                             rr.Transform3D.columns(translation=ro.body_xyz))
-            for name, values in (("reward", ro.reward), ("disc_logp", ro.disc_logp),
-                                 ("x_velocity", ro.x_velocity),
-                                 ("perturbation", ro.perturbation_active)):
-                rec.log(f"{base}/{name}", rr.SeriesLines(colors=[color], names=[f"z={k}"]),
+    with files.atomic_path(path) as tmp:
+        with rr.RecordingStream("smerl_dmc", recording_id=recording_id) as rec:
+            rec.save(tmp, default_blueprint=bp)
+            rec.set_log_time_enabled(False)
+            if properties:
+                rec.send_property("run", rr.AnyValues(**{k: str(v) for k, v in properties.items()}))
+            for ro in rollouts:
+                k = ro.latent
+                color = latent_color(k)
+                T = len(ro.reward)
+                idx = [rr.TimeColumn("step", sequence=np.arange(T)),
+                       rr.TimeColumn("sim_time", duration=np.arange(T) * dt)]
+                base = f"/latent_{k}"
+                rec.log(f"{base}/world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+                for g, name in enumerate(ro.geom_names):
+                    ent = f"{base}/world/{name}"
+                    rec.log(ent, _shape_archetype(rr, int(ro.geom_types[g]), ro.geom_sizes[g],
+                                                  ro.geom_rgba[g]), static=True)
+                    rec.send_columns(ent, idx, rr.Transform3D.columns(
+                        translation=ro.geom_xpos[:, g], quaternion=ro.geom_xquat[:, g]))
+                rec.log(f"{base}/world/path", rr.LineStrips3D([ro.body_xyz], colors=[color]),
                         static=True)
-                rec.send_columns(f"{base}/{name}", idx, rr.Scalars.columns(scalars=values))
-            if planar:  # 2D view: screen coordinates (x, -y), world y up (module docstring)
-                xy = to_screen(ro.body_xyz[:, :2])
-                radius = ro.point_radius if ro.point_radius is not None else 0.1
-                rec.log(f"{base}/xy_path", rr.LineStrips2D([xy], colors=[color]), static=True)
-                rec.send_columns(f"{base}/xy", idx, rr.Points2D.columns(
-                    positions=xy, radii=np.full(T, radius), colors=np.tile(color, (T, 1))))
-                if ro.wall_outlines:
-                    rec.log(f"{base}/walls", rr.LineStrips2D(
-                        [to_screen(np.vstack([o, o[:1]])) for o in ro.wall_outlines],
-                        colors=[[90, 90, 90]], radii=[0.015]), static=True)
-                rec.log(f"{base}/axes", rr.Arrows2D(
-                    origins=[[0.0, 0.0], [0.0, 0.0]], vectors=to_screen(np.eye(2)),
-                    labels=["+x", "+y"], colors=[[220, 60, 60], [60, 180, 60]]), static=True)
-        rec.flush()
-    os.replace(tmp, path)
+                # The torso as a moving frame (what the 3D view's eye tracks) with a point at it.
+                rec.log(f"{base}/world/body", rr.Points3D([[0.0, 0.0, 0.0]], radii=[0.05],
+                                                          colors=[color]), static=True)
+                rec.send_columns(f"{base}/world/body", idx,
+                                 rr.Transform3D.columns(translation=ro.body_xyz))
+                for name, values in (("reward", ro.reward), ("disc_logp", ro.disc_logp),
+                                     ("x_velocity", ro.x_velocity),
+                                     ("perturbation", ro.perturbation_active)):
+                    rec.log(f"{base}/{name}", rr.SeriesLines(colors=[color], names=[f"z={k}"]),
+                            static=True)
+                    rec.send_columns(f"{base}/{name}", idx, rr.Scalars.columns(scalars=values))
+                if planar:  # 2D view: screen coordinates (x, -y), world y up (module docstring)
+                    xy = to_screen(ro.body_xyz[:, :2])
+                    radius = ro.point_radius if ro.point_radius is not None else 0.1
+                    rec.log(f"{base}/xy_path", rr.LineStrips2D([xy], colors=[color]), static=True)
+                    rec.send_columns(f"{base}/xy", idx, rr.Points2D.columns(
+                        positions=xy, radii=np.full(T, radius), colors=np.tile(color, (T, 1))))
+                    if ro.wall_outlines:
+                        rec.log(f"{base}/walls", rr.LineStrips2D(
+                            [to_screen(np.vstack([o, o[:1]])) for o in ro.wall_outlines],
+                            colors=[[90, 90, 90]], radii=[0.015]), static=True)
+                    rec.log(f"{base}/axes", rr.Arrows2D(
+                        origins=[[0.0, 0.0], [0.0, 0.0]], vectors=to_screen(np.eye(2)),
+                        labels=["+x", "+y"], colors=[[220, 60, 60], [60, 180, 60]]), static=True)
+            rec.flush()
     return path
 
-
-def read_scalar_series(path: str, entity: str) -> np.ndarray:
-    """Reads back a Scalars entity written by ``write_recording`` (ordered by step)."""
-    from rerun.chunk import RrdReader
-
-    steps, values = [], []
-    for chunk in RrdReader(path).stream():
-        if chunk.entity_path != entity or chunk.is_static:
-            continue
-        rb = chunk.to_record_batch()
-        steps.extend(rb.column("step").to_pylist())
-        values.extend(v[0] for v in rb.column("Scalars:scalars").to_pylist())
-    order = np.argsort(steps)
-    return np.asarray(values, dtype=float)[order]
-
-
-def entity_paths(path: str) -> set[str]:
-    from rerun.chunk import RrdReader
-
-    return {c.entity_path for c in RrdReader(path).stream()}

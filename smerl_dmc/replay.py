@@ -119,11 +119,6 @@ class ReplayBuffer:
         return max(0, self.total_added - self.running_length - self._oldest)
 
     @property
-    def current_episode(self) -> int:
-        """Id of the running episode (the next transition's episode)."""
-        return self.num_episodes
-
-    @property
     def _ptr(self) -> int:
         return self.total_added % self.capacity
 
@@ -175,11 +170,9 @@ class ReplayBuffer:
         start = self.total_added - n
         return torch.arange(start, self.total_added, device=self.device) % self.capacity
 
-    def last_episode_indices(self, length: int) -> torch.Tensor:
-        """Slots of the ``length`` most recently added transitions, oldest first."""
-        length = min(length, self.size)
-        return torch.arange(self.total_added - length, self.total_added,
-                            device=self.device) % self.capacity
+    def next_observations(self, indices: torch.Tensor) -> torch.Tensor:
+        """The flat next observations stored at ``indices`` (e.g. ``running_indices()``)."""
+        return self.data[indices][:, self._next_obs]
 
     def sample_indices(self, batch_size: int, generator: torch.Generator | None = None
                        ) -> torch.Tensor:

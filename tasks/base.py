@@ -17,8 +17,6 @@ Step semantics (both environment backends; see docs/tasks.md):
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from dm_control import composer
 
@@ -198,8 +196,3 @@ class SmerlTask(composer.Task):
         self._reward = float(state["task/reward"])
         self._terminated = bool(state["task/terminated"])
         self._x_velocity = float(state["task/x_velocity"])
-
-
-def is_finite_and_bounded(values: np.ndarray, bound: float) -> bool:
-    m = float(np.max(np.abs(values))) if values.size else 0.0
-    return math.isfinite(m) and m < bound
