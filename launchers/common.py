@@ -6,9 +6,17 @@ code 2, with nothing half-written (files are written to a temp name and renamed)
 fails once started (training diverged, a full or read-only disk) ends in one line and exit code
 1. What every failure prints and leaves behind: docs/errors.md.
 
+Config entry point: ``main_with_errors(main, config_overrides=True)`` pulls every
+``--config.KEY=VALUE`` (or ``--config.KEY VALUE``) out of the command line and calls
+``main(argv, overrides)`` with them as one ``{KEY: text}`` dict, in command-line order; that dict
+is the only form overrides travel in (to subprocesses as ``--config.KEY=text`` again), and
+``apply_overrides`` applies it to a run's ConfigDict, parsing each text by the type of the
+field it replaces. ``config.env`` also takes the options of the run's task (``tasks.options``,
+e.g. ``--config.env.robot=gym``).
+
 No launcher ignores a ``--config.X``: the ones that train (train, sweep, reproduce) validate every
-override against the config of each run before anything runs, the others refuse any override in
-one line (``main_with_errors(..., config_overrides=False)``, the default).
+override against the config of each run before anything runs, the others
+(``main_with_errors(main)``, which calls ``main(argv)``) refuse any override in one line.
 """
 
 from __future__ import annotations
@@ -252,22 +260,30 @@ def check_choice(kind: str, value: str, valid) -> str:
     return value
 
 
-def main_with_errors(main: Callable[[list[str]], None], *,
-                     config_overrides: bool = False) -> None:
+def main_with_errors(main: Callable[..., None], *, config_overrides: bool = False) -> None:
     """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2); every
     launcher takes flags only, so a positional argument is such an error.
 
-    ``config_overrides``: whether this launcher uses ``CONFIG_OVERRIDES`` (and validates them);
-    a launcher that does not refuses any ``--config.X`` before ``main`` runs, naming the key."""
+    ``config_overrides``: whether this launcher takes overrides; it is then called as
+    ``main(argv, overrides)`` (validating them is its job). A launcher that does not is called
+    as ``main(argv)``, and any ``--config.X`` is refused before it runs, naming the key."""
+    try:
+        argv, overrides = split_config_overrides(sys.argv)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
 
     def wrapped(argv):
         try:
             if len(argv) > 1:
                 raise UserError(f"unexpected arguments: {' '.join(argv[1:])}")
-            if CONFIG_OVERRIDES and not config_overrides:
+            if config_overrides:
+                main(argv, overrides)
+                return
+            if overrides:
                 name = os.path.splitext(os.path.basename(sys.argv[0]))[0]
                 raise UserError(f"{name} takes no --config overrides (got --config."
-                                f"{next(iter(CONFIG_OVERRIDES))}); use its flags")
+                                f"{next(iter(overrides))}); use its flags")
             main(argv)
         except UserError as e:
             print(f"error: {e}", file=sys.stderr)
@@ -283,14 +299,4 @@ def main_with_errors(main: Callable[[list[str]], None], *,
                   "directory's files are never half-written)", file=sys.stderr)
             sys.exit(1)
 
-    try:
-        argv, overrides = split_config_overrides(sys.argv)
-    except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-    global CONFIG_OVERRIDES
-    CONFIG_OVERRIDES = overrides
     app.run(wrapped, argv=argv)
-
-
-CONFIG_OVERRIDES: dict[str, str] = {}

@@ -264,13 +264,13 @@ def define_flags() -> None:
     flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
 
 
-def main(argv):
+def main(argv, overrides: dict[str, str]):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
     summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
                         seeds=FLAGS.seeds, parallel=FLAGS.parallel,
-                        config_overrides=common.CONFIG_OVERRIDES)
+                        config_overrides=overrides)
     if summary["failed"]:
         sys.exit(1)
 

@@ -694,7 +694,7 @@ def define_flags():
     return flags.FLAGS
 
 
-def plan_from_flags(FLAGS) -> tuple[list[Run], dict]:
+def plan_from_flags(FLAGS, overrides: dict[str, str]) -> tuple[list[Run], dict]:
     preset = PRESETS.get(FLAGS.preset) if FLAGS.preset else None
     if preset:
         given = [n for n in ("tasks", "methods", "grid") if FLAGS[n].present]
@@ -734,7 +734,7 @@ def plan_from_flags(FLAGS) -> tuple[list[Run], dict]:
         r_sac = {all_tasks[0]: FLAGS.r_sac}
     else:
         r_sac = read_r_sac(FLAGS.r_sac_from, all_tasks)
-    if "agent.r_sac" in common.CONFIG_OVERRIDES and r_sac:
+    if "agent.r_sac" in overrides and r_sac:
         raise common.UserError("give --config.agent.r_sac or --r_sac/--r_sac_from, not both")
     if FLAGS.backend == "ray":
         import_ray()
@@ -743,14 +743,14 @@ def plan_from_flags(FLAGS) -> tuple[list[Run], dict]:
     root = os.path.abspath(FLAGS.root)
     if os.path.exists(root) and not os.path.isdir(root):
         raise common.UserError(f"--root={FLAGS.root} exists and is not a directory")
-    run_list = expand(blocks, seeds, root=root, fixed=common.CONFIG_OVERRIDES, r_sac=r_sac,
+    run_list = expand(blocks, seeds, root=root, fixed=overrides, r_sac=r_sac,
                       evaluate=evaluate)
     previous = _read_json(os.path.join(root, "sweep.json"))
     check_existing(run_list, {r["name"]: r for r in previous.get("runs", [])
                               if isinstance(r, dict) and "name" in r})
     header = {"command": shlex.join(["python", "-m", "launchers.sweep"] + sys.argv[1:]),
               "preset": FLAGS.preset, "blocks": [list(map(list, b)) for b in blocks],
-              "seeds": seeds, "fixed_overrides": dict(common.CONFIG_OVERRIDES),
+              "seeds": seeds, "fixed_overrides": dict(overrides),
               "r_sac": r_sac, "evaluate": list(evaluate or [])}
     return run_list, header
 
@@ -759,9 +759,9 @@ def _interrupt(signum, frame):
     raise KeyboardInterrupt(f"signal {signum}")
 
 
-def main(argv):
+def main(argv, overrides: dict[str, str]):
     del argv  # (positional arguments are refused by common.main_with_errors)
-    run_list, header = plan_from_flags(FLAGS)
+    run_list, header = plan_from_flags(FLAGS, overrides)
     if FLAGS.dry_run:
         for run in run_list:
             print(f"{run.name}\n  {shlex.join(run.train_argv())}")

@@ -321,7 +321,8 @@ def define_flags() -> None:
     flags.DEFINE_bool("progress", True, "print a progress line every log interval")
 
 
-def main(argv):
+def main(argv, overrides: dict[str, str]):
+    """``overrides``: the command line's ``--config.KEY=text`` (common.main_with_errors)."""
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.workdir:
         raise common.UserError("--workdir is required")
@@ -338,11 +339,11 @@ def main(argv):
                 raise common.UserError(f"{workdir} holds a run with {name}={saved[name]!r}, "
                                        f"not {given!r}")
         config = runs.config_from_json(saved)
-        if common.CONFIG_OVERRIDES:
-            config = common.apply_overrides(config, common.CONFIG_OVERRIDES)
+        if overrides:
+            config = common.apply_overrides(config, overrides)
             if runs.is_finished(workdir):
                 # not retrained: the overrides must be what it was trained with
-                common.check_saved_config(workdir, saved, config, common.CONFIG_OVERRIDES)
+                common.check_saved_config(workdir, saved, config, overrides)
             elif runs.config_to_json(config) != saved:
                 raise common.UserError(f"{workdir} was started with another config; "
                                        "resume it without --config overrides")
@@ -355,7 +356,7 @@ def main(argv):
         common.check_choice("method", FLAGS.method, configs.ALL_METHODS)
         config = configs.get_config(FLAGS.task, FLAGS.method)
         config.seed = int(FLAGS.seed or 0)
-        config = common.apply_overrides(config, common.CONFIG_OVERRIDES)
+        config = common.apply_overrides(config, overrides)
     train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
 
 
