@@ -10,6 +10,13 @@
 4. record every latent of SMERL seed 0 on the training task and on one perturbed level;
 5. report: robustness curves, per-latent tables, sub-optimality figure, latent paths.
 
+Reproduce is a preset of the sweep machinery (launchers/sweep.py ``run_grid``, launchers/grid.py)
+plus its R_SAC stage: stages 1 and 2-3 are grids of runs run, logged, evaluated and recorded in
+``ROOT/sweep.json`` the way a sweep's are, on the local pool (``--parallel`` runs at a time) or on
+Ray (``--backend=ray``), one reproduce or sweep at a time per root (``ROOT/.sweep.lock``). Runs
+sit at the preset's point, so their names are ``ROOT/<method>-s<seed>`` (grid.run_name without a
+task or a grid point); logs ``ROOT/logs/<name>.log`` and ``<name>.eval-<condition>.log``.
+
 Resumable: finished stages are skipped (finished runs are not retrained, killed runs resume from
 their checkpoints, existing evaluations and recordings are kept). ``--preset=demo`` is the small
 budget of ``make demo``; ``--preset=paper`` the paper's budgets.
@@ -26,14 +33,16 @@ a run trained with another value of an overridden key is refused too.
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import shlex
 import sys
 import time
 
 from absl import flags
 
 import tasks
-from launchers import common, configs, pool, runs
+from launchers import backends, common, configs, grid, runs, sweep
 
 FLAGS = flags.FLAGS
 
@@ -91,20 +100,6 @@ def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str
     return out
 
 
-def check_existing(root: str, task: str, runs_planned, overrides: dict) -> None:
-    """Refuses a planned run directory that holds a run trained with another value of a key
-    this command overrides (checked before anything runs)."""
-    for method, seed in runs_planned:
-        workdir = os.path.join(root, run_name(method, seed))
-        if not os.path.exists(os.path.join(workdir, "config.json")):
-            continue
-        saved = common.read_run_config(workdir)
-        config = configs.get_config(task, method)
-        config.seed = int(seed)
-        config = common.apply_overrides(config, overrides[method])
-        common.check_saved_config(workdir, saved, config, overrides[method])
-
-
 def _default_methods() -> tuple[str, ...]:
     import agents
 
@@ -135,27 +130,25 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
             "conditions": conditions}
 
 
-def run_name(method: str, seed: int) -> str:
-    return f"{method}-s{seed}"
-
-
-def train_job(root: str, task: str, method: str, seed: int, overrides: dict) -> pool.Job:
-    workdir = os.path.join(root, run_name(method, seed))
-    argv = pool.launcher_argv("train", task=task, method=method, seed=seed, workdir=workdir,
-                              resume=True, config=overrides)
-    return pool.Job(run_name(method, seed), argv, os.path.join(root, "logs",
-                                                                 f"{run_name(method, seed)}.log"))
-
-
-def _run_or_fail(jobs, parallel):
-    pool.run_jobs(jobs, parallel=parallel)
-    failed = [j for j in jobs if j.returncode != 0]
-    return failed
+def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | None = None,
+              conditions=()) -> list[grid.Run]:
+    """The runs of (method, seed) ``pairs`` at the preset's point (no grid axis: the names are
+    ``<method>-s<seed>``), each with its method's overrides; ``agent.r_sac`` for the non-RARL
+    ones once R_SAC is known."""
+    out = []
+    for method, seed in pairs:
+        out += grid.expand([((task,), (method,), ())], [seed], root=root,
+                           fixed=overrides[method], evaluate=conditions,
+                           r_sac=None if r_sac is None else {task: r_sac},
+                           task_in_name=False, needs_r_sac=r_sac is not None)
+    return out
 
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
-              seeds=None, parallel: int | None = None,
-              config_overrides: dict | None = None) -> dict:
+              seeds=None, parallel: int | None = None, config_overrides: dict | None = None,
+              backend=None) -> dict:
+    """The protocol (module docstring) on ``backend`` (default: the local pool, ``parallel``
+    runs at a time), through the same grid runner as launchers.sweep."""
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -167,19 +160,30 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     user_overrides = dict(config_overrides or {})
     overrides = training_overrides(task, ("sac", "smerl") + p["methods"], p["overrides"],
                                    user_overrides)
-    planned = [("sac", 0)] + [(m, s) for m in p["methods"] for s in p["seeds"]]
-    check_existing(root, task, dict.fromkeys(planned), overrides)
-    os.makedirs(root, exist_ok=True)
+    pairs = [(m, s) for m in p["methods"] for s in p["seeds"]]
+    first = grid_runs(root, task, [("sac", 0)], overrides)
+    grid.check_existing(first + grid_runs(root, task, [x for x in pairs if x != ("sac", 0)],
+                                          overrides))
+    backend = backend or backends.LocalBackend(parallel)
+    with sweep.holding(root):
+        return sweep.run_interruptible(
+            lambda: _stages(task, preset, root, p, overrides, user_overrides, first, pairs,
+                            backend), root)
+
+
+def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, backend) -> dict:
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
                             flush=True)
+    header = {"command": shlex.join(["python", "-m", "launchers.reproduce"] + sys.argv[1:]),
+              "preset": preset, "task": task, "fixed_overrides": user_overrides}
 
     # 1. SAC seed 0 -> R_SAC
     stage("1/5 train SAC seed 0 and measure R_SAC")
-    failed = _run_or_fail([train_job(root, task, "sac", 0, overrides["sac"])], 1)
-    if failed:
-        raise common.UserError(f"SAC training failed; see {failed[0].log}")
-    sac_dir = os.path.join(root, run_name("sac", 0))
+    done = sweep.run_grid(first, root, backend, header=header, on_phase=lambda *a: None)
+    if sweep.failed(done["runs"]):
+        raise common.UserError(f"SAC training failed; see {first[0].log()}")
+    sac_dir = first[0].workdir
     eps = common.apply_overrides(configs.get_config(task, "smerl"),
                                  overrides["smerl"]).agent.eps_fraction
     record_ = runs.r_sac_record(runs.read_final(sac_dir), task, eps, sac_dir)
@@ -193,29 +197,18 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
           f"deterministic {record_['deterministic_return']:.3f}); SMERL threshold = "
           f"{record_['threshold']:.3f}", file=sys.stderr)
 
-    # 2. every method x seed
-    stage(f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds")
-    jobs = []
-    for method in p["methods"]:
-        for seed in p["seeds"]:
-            if method == "sac" and seed == 0:
-                continue
-            run_overrides = dict(overrides[method])
-            if method != "rarl":
-                run_overrides["agent.r_sac"] = r_sac
-            jobs.append(train_job(root, task, method, seed, run_overrides))
-    failed = _run_or_fail(jobs, parallel)
-    run_dirs = [os.path.join(root, run_name(m, s)) for m in p["methods"] for s in p["seeds"]]
-    run_dirs = [d for d in run_dirs if runs.is_finished(d)]
-
-    # 3. evaluate every finished run on every perturbation
+    # 2. every method x seed (SAC seed 0 as trained in stage 1), 3. evaluated on every condition
     conditions = list(p["conditions"])
-    stage(f"3/5 evaluate {len(run_dirs)} runs on {', '.join(conditions)}")
-    from launchers import evaluate
-
-    for d in run_dirs:
-        for condition in conditions:
-            evaluate.evaluate(d, condition, workers=parallel)
+    run_list = [dataclasses.replace(first[0], evaluate=tuple(conditions)) if pair == ("sac", 0)
+                else grid_runs(root, task, [pair], overrides, r_sac=r_sac,
+                               conditions=conditions)[0] for pair in pairs]
+    titles = {"train": f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds",
+              "evaluate": f"3/5 evaluate the finished runs on {', '.join(conditions)}"}
+    result = sweep.run_grid(run_list, root, backend, header={**header, "r_sac": {task: r_sac}},
+                            on_phase=lambda phase, text: (stage(titles[phase]),
+                                                          print(f"  {text}", file=sys.stderr)))
+    failed = sweep.failed(result["runs"])
+    run_dirs = [run.workdir for run in run_list if runs.is_finished(run.workdir)]
 
     # 4. recordings of SMERL seed 0 (or the first latent method)
     stage("4/5 record every latent")
@@ -239,7 +232,7 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     written = report.make(run_dirs, out)
     summary = {"task": task, "preset": preset, "root": root, "r_sac": r_sac,
                "config_overrides": user_overrides,
-               "runs": run_dirs, "failed": [j.name for j in failed], "report": out,
+               "runs": run_dirs, "failed": [r["name"] for r in failed], "report": out,
                "figures": written["png"], "recordings": recordings,
                "seconds": time.perf_counter() - t0}
     common.atomic_write_json(os.path.join(root, "reproduce.json"), summary)
@@ -247,7 +240,7 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
         print("\n" + f.read())
     print(f"R_SAC = {r_sac:.3f}  ({len(run_dirs)} runs, {time.perf_counter() - t0:.0f}s)")
     if failed:
-        print("FAILED runs: " + ", ".join(f"{j.name} (log {j.log})" for j in failed))
+        print("FAILED runs: " + ", ".join(f"{r['name']} (log {r['log']})" for r in failed))
     print(f"figures and tables: {out}/")
     for path in recordings:
         print(f"recording: rerun {path}")
@@ -261,16 +254,23 @@ def define_flags() -> None:
     flags.DEFINE_string("root", None, "directory holding every run (default runs/<task>)")
     flags.DEFINE_list("methods", None, "methods (default: the preset's)")
     flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
-    flags.DEFINE_integer("parallel", None, "concurrent training runs (default: every core)")
+    backends.define_flags(flags, "concurrent runs (default: every core); local Ray: its CPUs")
 
 
 def main(argv, overrides: dict[str, str]):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.task:
         raise common.UserError("--task is required; valid: " + ", ".join(tasks.TASKS))
-    summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root, methods=FLAGS.methods,
-                        seeds=FLAGS.seeds, parallel=FLAGS.parallel,
-                        config_overrides=overrides)
+    backend = None
+    if FLAGS.backend == "ray":  # (the local pool is built by reproduce, after every check)
+        backend = backends.from_flags(FLAGS)
+    try:
+        summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root,
+                            methods=FLAGS.methods, seeds=FLAGS.seeds, parallel=FLAGS.parallel,
+                            config_overrides=overrides, backend=backend)
+    finally:
+        if backend is not None:
+            backend.close()
     if summary["failed"]:
         sys.exit(1)
 

@@ -1,4 +1,5 @@
-"""launchers.sweep: exact grid expansion, the local pool, kill-and-resume, failures, Ray = local."""
+"""launchers.sweep and launchers.grid: exact grid expansion, the local pool, kill-and-resume,
+failures, Ray = local."""
 
 import csv
 import itertools
@@ -12,7 +13,7 @@ import time
 
 import pytest
 
-from launchers import common, sweep
+from launchers import backends, common, grid, sweep
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 # A tiny nav2d SAC run: 2 episodes of 100 steps, updates from step 100, a checkpoint every 100.
@@ -59,7 +60,7 @@ def sweep_json(root):
 
 def test_grid_expansion_is_exact_and_names_are_stable(tmp_path):
     blocks = [(["nav2d"], ["sac", "smerl"], ["agent.alpha=0.1,0.5,1,10", "agent.batch_size=32,64"])]
-    out = sweep.expand(blocks, [0, 1], root=str(tmp_path), r_sac={"nav2d": -7.0},
+    out = grid.expand(blocks, [0, 1], root=str(tmp_path), r_sac={"nav2d": -7.0},
                        fixed={"total_steps": "300"})
     combos = [(r.method, r.point["agent.alpha"], r.point["agent.batch_size"], r.seed) for r in out]
     want = list(itertools.product(["sac", "smerl"], [0.1, 0.5, 1.0, 10.0], [32, 64], [0, 1]))
@@ -76,13 +77,13 @@ def test_grid_expansion_is_exact_and_names_are_stable(tmp_path):
         assert "--resume" in r.train_argv() and f"--seed={r.seed}" in r.train_argv()
     # Same grid written differently (axis order, value order, 1 vs 1.0, a repeated value,
     # a config. prefix): the same runs under the same names.
-    again = sweep.expand([(["nav2d"], ["smerl", "sac"],
+    again = grid.expand([(["nav2d"], ["smerl", "sac"],
                            ["config.agent.batch_size=64,32", "agent.alpha=10,1.0,1,0.5,0.1"])],
                          [1, 0, 1], root=str(tmp_path), r_sac={"nav2d": -7.0},
                          fixed={"total_steps": "300"})
     assert sorted(r.name for r in again) == sorted(names)
     # No grid: one run per task x method x seed.
-    plain = sweep.expand([(["nav2d"], ["sac"], [])], [0, 3], root=str(tmp_path))
+    plain = grid.expand([(["nav2d"], ["sac"], [])], [0, 3], root=str(tmp_path))
     assert [r.name for r in plain] == ["nav2d-sac-s0", "nav2d-sac-s3"]
     assert plain[0].point == {} and plain[0].overrides == {}
 
@@ -90,34 +91,34 @@ def test_grid_expansion_is_exact_and_names_are_stable(tmp_path):
 def test_fig6_preset_is_the_papers_alpha_epsilon_points(tmp_path):
     (tmp_path / "repro").mkdir()
     (tmp_path / "repro" / "r_sac.json").write_text('{"r_sac": 123.5, "eps_fraction": 0.1}')
-    r_sac = sweep.read_r_sac([str(tmp_path / "repro")], ["cheetah_goal"])
+    r_sac = grid.read_r_sac([str(tmp_path / "repro")], ["cheetah_goal"])
     assert r_sac == {"cheetah_goal": 123.5}
-    (tasks, methods, grid), = sweep.PRESETS["fig6"]["blocks"]
-    out = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
+    (tasks, methods, axes), = sweep.PRESETS["fig6"]["blocks"]
+    out = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
                        evaluate=sweep.PRESETS["fig6"]["evaluate"])
     pairs = [(r.point["agent.alpha"], r.point["agent.eps_fraction"]) for r in out]
     assert pairs == [(0.1, 0.1), (0.5, 0.1), (1.0, 0.1), (10.0, 0.1), (1.0, 0.2), (1.0, 0.3)]
     assert all(r.task == "cheetah_goal" and r.method == "smerl" for r in out)
     assert all(r.evaluate == ("obstacle", "force_pulse") for r in out)
     # the plain name 'force' is an alias of force_<eval.force_mode>; 'all' = every condition
-    alias = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
+    alias = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
                          evaluate=("force", "force_pulse"))
     assert all(r.evaluate == ("force_pulse",) for r in alias)
-    every = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
+    every = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
                          evaluate=("all",), fixed={"eval.force_mode": "sustained"})
     assert every[0].evaluate == ("obstacle", "force_pulse", "force_sustained", "motor")
-    sustained = sweep.expand([(tasks, methods, grid)], [0], root=str(tmp_path / "s"),
+    sustained = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"),
                              r_sac=r_sac, evaluate=("force",),
                              fixed={"eval.force_mode": "sustained"})
     assert sustained[0].evaluate == ("force_sustained",)
     assert all(float(r.overrides["agent.r_sac"]) == 123.5 for r in out)
     assert out[0].name == "cheetah_goal-smerl-agent.alpha=0.1-agent.eps_fraction=0.1-s0"
-    both = sweep.expand(sweep.PRESETS["sensitivity"]["blocks"], [0], root=str(tmp_path / "s"),
+    both = grid.expand(sweep.PRESETS["sensitivity"]["blocks"], [0], root=str(tmp_path / "s"),
                         r_sac=r_sac)
     assert len(both) == 6 + 2 * 4  # fig6 + SAC+DIAYN alpha on cheetah_goal and walker_velocity
 
 
-@pytest.mark.parametrize("grid, message", [
+@pytest.mark.parametrize("axes, message", [
     (["agent.alpha"], "expected KEY=V1,V2"),
     (["agent.alpha="], "no values"),
     (["agent.alpha=1,,2"], "empty value"),
@@ -131,9 +132,9 @@ def test_fig6_preset_is_the_papers_alpha_epsilon_points(tmp_path):
     (["agent.alpha=abc"], "config.agent.alpha is a float"),
     (["agent.batch_size=0"], "batch_size"),
 ])
-def test_bad_grids_are_user_errors(tmp_path, grid, message):
+def test_bad_grids_are_user_errors(tmp_path, axes, message):
     with pytest.raises(common.UserError) as e:
-        sweep.expand([(["nav2d"], ["sac"], grid)], [0], root=str(tmp_path / "s"))
+        grid.expand([(["nav2d"], ["sac"], axes)], [0], root=str(tmp_path / "s"))
     assert message in str(e.value)
     assert not (tmp_path / "s").exists()
 
@@ -149,11 +150,11 @@ def test_other_bad_input(tmp_path, monkeypatch):
     ]
     for kwargs, message in cases:
         with pytest.raises(common.UserError) as e:
-            sweep.expand(kwargs.pop("blocks"), [0], root=str(tmp_path / "s"), **kwargs)
+            grid.expand(kwargs.pop("blocks"), [0], root=str(tmp_path / "s"), **kwargs)
         assert message in str(e.value)
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     with pytest.raises(common.UserError, match=r"pip install -e \.\[ray\]"):
-        sweep.import_ray()
+        backends.import_ray()
     assert not (tmp_path / "s").exists()
 
 
@@ -249,7 +250,7 @@ def test_killed_sweep_resumes_without_retraining(tmp_path, local_sweep):
     assert {p: os.stat(s0 / p).st_mtime_ns for p in stamps} == stamps  # not retrained
     status = {r["name"]: r["status"] for r in sweep_json(root)["runs"]}
     assert status == {"nav2d-sac-s0": "skipped", "nav2d-sac-s1": "resumed"}
-    assert "resuming at step" in open(root / "logs" / "nav2d-sac-s1.train.log").read()
+    assert "resuming at step" in open(root / "logs" / "nav2d-sac-s1.log").read()
     # The resumed run equals the uninterrupted one of the local sweep (same seed, same config).
     assert metrics(s1) == metrics(local_root / "nav2d-sac-s1")
     assert final(s1) == final(local_root / "nav2d-sac-s1")
@@ -258,18 +259,18 @@ def test_killed_sweep_resumes_without_retraining(tmp_path, local_sweep):
 def test_reused_root_with_another_config_is_refused(tmp_path, local_sweep):
     root = tmp_path / "s"
     shutil.copytree(local_sweep[0] / "nav2d-sac-s0", root / "nav2d-sac-s0")
-    plan = sweep.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
+    plan = grid.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
                         fixed={**TINY, "total_steps": 400})
     with pytest.raises(common.UserError) as e:
-        sweep.check_existing(plan, {})
-    assert "trained with config.total_steps=200, this sweep asks for 400" in str(e.value)
-    sweep.check_existing(sweep.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
+        grid.check_existing(plan, {})
+    assert "trained with config.total_steps=200, this command asks for 400" in str(e.value)
+    grid.check_existing(grid.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
                                       fixed=TINY), {})  # the same config is fine
     # Keys the previous sweep on this root overrode count too: dropping one is refused.
-    plan = sweep.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
+    plan = grid.expand([(["nav2d"], ["sac"], [])], [0], root=str(root),
                         fixed={k: v for k, v in TINY.items() if k != "total_steps"})
     with pytest.raises(common.UserError, match="config.total_steps=200"):
-        sweep.check_existing(plan, {"nav2d-sac-s0": {"overrides": TINY}})
+        grid.check_existing(plan, {"nav2d-sac-s0": {"overrides": TINY}})
 
 
 @pytest.mark.ray
