@@ -286,3 +286,26 @@ def test_ray_backend_equals_local_backend(tmp_path, local_sweep):
     for name in ("nav2d-sac-s0", "nav2d-sac-s1"):
         assert metrics(root / name) == metrics(local_root / name)
         assert final(root / name) == final(local_root / name)
+
+
+def test_reproduce_runs_keep_their_names_in_the_one_scheme():
+    """reproduce's runs sit at the preset's point: ``<method>-s<seed>``, the directories of the
+    committed reproduce roots; a sweep's names add the task and the grid point."""
+    from launchers import reproduce
+
+    assert grid.run_name("sac", 0) == "sac-s0"
+    assert grid.run_name("sac", 0, task="nav2d") == "nav2d-sac-s0"
+    assert grid.run_name("smerl", 2, {"agent.alpha": 1.0}, task="nav2d") == \
+        "nav2d-smerl-agent.alpha=1.0-s2"
+    root = os.path.join(ROOT, "results", "nav2d_paper")
+    p = reproduce.plan("nav2d", "paper")
+    overrides = reproduce.training_overrides("nav2d", ("sac", "smerl") + p["methods"],
+                                             p["overrides"], {})
+    pairs = [(m, s) for m in p["methods"] for s in p["seeds"]]
+    planned = reproduce.grid_runs(root, "nav2d", pairs, overrides, r_sac=-7.0,
+                                  conditions=p["conditions"])
+    assert sorted(r.name for r in planned) == sorted(
+        d for d in os.listdir(root) if os.path.exists(os.path.join(root, d, "config.json")))
+    assert planned[0].log() == os.path.join(root, "logs", "sac-s0.log")
+    assert all(os.path.exists(r.log()) for r in planned)
+    grid.check_existing(reproduce.grid_runs(root, "nav2d", pairs, overrides))
