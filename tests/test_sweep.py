@@ -309,3 +309,12 @@ def test_reproduce_runs_keep_their_names_in_the_one_scheme():
     assert planned[0].log() == os.path.join(root, "logs", "sac-s0.log")
     assert all(os.path.exists(r.log()) for r in planned)
     grid.check_existing(reproduce.grid_runs(root, "nav2d", pairs, overrides))
+
+
+def test_one_sweep_or_reproduce_at_a_time_per_root(tmp_path):
+    with sweep.holding(str(tmp_path)):
+        with pytest.raises(common.UserError, match="another sweep or reproduce is running"):
+            with sweep.holding(str(tmp_path)):
+                pass
+    with sweep.holding(str(tmp_path)):  # released at the end of the block
+        pass
