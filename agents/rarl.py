@@ -169,26 +169,14 @@ def _check_fields(values: Mapping[str, Any]) -> None:
                          f"valid fields: {', '.join(valid)}")
 
 
-# Per-task agent values (docs/rarl.md). The environment's values come from the caller
-# (launchers/configs.py): the adversary bound is the robot's (the authors' force, gym-adv: 5 N per
-# body and axis for HalfCheetah, Hopper, Walker2d, scaled by the mass of our dm model over the
-# Gym model's) and the episode length is the task's.
-TASK_RARL: dict[str, dict[str, Any]] = {
-    "nav2d": dict(batch_size=1000, hidden_sizes=(32, 32)),
-    "cheetah_goal": dict(batch_size=4000),
-    "walker_velocity": dict(batch_size=4000),
-    "hopper_velocity": dict(batch_size=4000),
-}
-
-
-def rarl_config(task: str, *, adversary_bound: float, max_episode_steps: int,
+def rarl_config(task: str | None, *, adversary_bound: float, max_episode_steps: int,
                 **overrides: Any) -> RarlConfig:
-    """The per-task RARL preset for an environment whose adversary hook has ``adversary_bound``
-    (N) and whose episodes last ``max_episode_steps``, with ``overrides`` applied."""
-    if task not in TASK_RARL:
-        raise ValueError(f"unknown task {task!r} for rarl; valid tasks: {', '.join(TASK_RARL)}")
+    """The RARL preset for an environment whose adversary hook has ``adversary_bound`` (N) and
+    whose episodes last ``max_episode_steps``, with ``overrides`` applied (a task's own values,
+    e.g. nav2d's batch size, come from its protocol row in launchers/configs.py, which also
+    passes the robot's bound and the task's episode length; docs/rarl.md)."""
     _check_fields(overrides)
-    return RarlConfig(**{"task": task, **TASK_RARL[task], "adversary_bound": adversary_bound,
+    return RarlConfig(**{"task": task, "adversary_bound": adversary_bound,
                          "max_episode_steps": max_episode_steps, **overrides})
 
 

@@ -34,14 +34,20 @@ class Protocol:
       eval_conditions: condition name -> (perturbation, tasks.load options). Each condition is
         evaluated over the perturbation's level grid into eval/<name>.json; reproduce and
         ``launchers.evaluate --perturbation=all`` evaluate all of them, in this order.
+      record: the recorded perturbed world of ``launchers.reproduce``: (an evaluation
+        condition or ``force``, a level).
       agent: per-task agent overrides of the continuous-control defaults in
         agents.DiversityConfig.
+      rarl: per-task overrides of agents.RarlConfig's defaults (RARL's adversary bound is the
+        robot's, its episode length the task's: both from ``tasks.spec(task)``).
     """
 
     budget: int
     checkpoint_every: int
     eval_conditions: Mapping[str, tuple[str, Mapping[str, Any]]]
+    record: tuple[str, float]
     agent: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    rarl: Mapping[str, Any] = dataclasses.field(default_factory=dict)
 
     def check(self, task: str) -> None:
         """ValueError unless every condition names a perturbation and options of ``task``."""
@@ -71,6 +77,10 @@ def _locomotion_conditions() -> dict[str, tuple[str, dict]]:
 PROTOCOLS = {
     "nav2d": Protocol(
         budget=50_000, checkpoint_every=5_000, agent=dict(agents.PAPER_NAV2D),
+        rarl=dict(batch_size=1000, hidden_sizes=(32, 32)),
+        # the barrier at D = 0.1 m, which stops a straight line; the best untouched detour
+        # costs 0.94 (docs/tasks.md)
+        record=("barrier_plus", 0.1),
         eval_conditions={
             # the barrier from either side of the start-goal line (latents come in mirror
             # bundles)
@@ -82,11 +92,11 @@ PROTOCOLS = {
             "wall_u": ("wall", {"layout": "u"}),
         }),
     "cheetah_goal": Protocol(budget=200_000, checkpoint_every=20_000,
-                             eval_conditions=_locomotion_conditions()),
+                             eval_conditions=_locomotion_conditions(), record=("obstacle", 0.2)),
     "walker_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
-                                eval_conditions=_locomotion_conditions()),
+                                eval_conditions=_locomotion_conditions(), record=("force", 50.0)),
     "hopper_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
-                                eval_conditions=_locomotion_conditions()),
+                                eval_conditions=_locomotion_conditions(), record=("force", 50.0)),
 }
 if set(PROTOCOLS) != set(tasks.TASKS):
     raise ValueError(f"launchers/configs.py PROTOCOLS must have one row per task: tasks without "
@@ -141,7 +151,8 @@ def agent_config(task: str, method: str, **overrides) -> dict:
     if methods.get(method).family == agents.RARL:  # RARL's preset is per task (agents/rarl.py)
         return agents.rarl_config(
             task, adversary_bound=tasks.spec(task).robot("dm").adversary.bound,
-            max_episode_steps=EPISODE_STEPS[task], **overrides).to_dict()
+            max_episode_steps=EPISODE_STEPS[task],
+            **{**PROTOCOLS[task].rarl, **overrides}).to_dict()
     values = {**TASK_AGENT[task], "max_episode_steps": EPISODE_STEPS[task], **overrides}
     return agents.method_config(method, **values).to_dict()
 

@@ -8,8 +8,9 @@ A method is known by its entry here and by its agent config, never by testing it
   agents' methods (checked on import);
 - its training budget: the task's budget (launchers/configs.py ``BUDGETS``) times
   ``budget_factor``;
-- how the report shows it: ``label`` and the matplotlib ``style`` of its curves; the table's
-  order is the report's order of methods.
+- how the report shows it: ``label`` and the matplotlib ``style`` of its curves, whether it is
+  the ``featured`` method (the one under study, SMERL) and whether it gets ``latent_tables``;
+  the table's order is the report's order of methods.
 
 What a method *does* (gated or not, how many latents) is its agent config's business
 (``config.agent.gate``, ``config.agent.num_latents``): launchers read those, not the name.
@@ -29,6 +30,9 @@ class Method:
     label: str                                  # how tables and legends name it
     style: dict[str, Any] = dataclasses.field(default_factory=dict)  # matplotlib line style
     budget_factor: int = 1                      # env steps: the task's budget times this
+    featured: bool = False     # the method under study: the report's Tables 4-5, sub-optimality
+    #                            figure and probability of improvement against the others
+    latent_tables: bool = True  # per-latent selection tables (none for a single policy)
 
     @property
     def family(self) -> str:
@@ -37,11 +41,11 @@ class Method:
 
 
 _TABLE = (  # labels and markers of the official plotting script; SMERL black and thick
-    Method("sac", "SAC (1 Policy)", dict(marker="o")),
+    Method("sac", "SAC (1 Policy)", dict(marker="o"), latent_tables=False),
     Method("sac_k", "SAC (5 Policies)", dict(marker="^")),
     Method("diayn", "DIAYN", dict(marker="+")),
     Method("sac_diayn", "SAC+DIAYN", dict(marker="D")),
-    Method("smerl", "SMERL", dict(marker="x", color="black", linewidth=2.5)),
+    Method("smerl", "SMERL", dict(marker="x", color="black", linewidth=2.5), featured=True),
     # the paper trains RARL for 5x the env steps of SAC
     Method("rarl", "RARL", dict(marker="s"), budget_factor=5),
 )

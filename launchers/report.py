@@ -62,14 +62,16 @@ def _task_geometry(task: str) -> tuple[bool, tuple[float, float, float, float] |
 
 def load_run(workdir: str) -> dict:
     """``smerl_dmc.report.load_run``'s record, with how the report shows the run: its method's
-    ``method_label``, ``method_style`` and ``method_order``, ``xlabels`` of its conditions, and
+    ``method_label``, ``method_style``, ``method_order``, ``featured`` and ``latent_tables``,
+    ``xlabels`` of its conditions, and
     the task's ``planar`` and ``extent``. A method the registry does not know keeps the
     report's defaults (its name, matplotlib's style)."""
     record = report.load_run(workdir)
     method = methods.METHODS.get(record["method"])
     if method is not None:
         record.update(method_label=method.label, method_style=dict(method.style),
-                      method_order=methods.order(method.name))
+                      method_order=methods.order(method.name), featured=method.featured,
+                      latent_tables=method.latent_tables)
     record["xlabels"] = {c: condition_xlabel(c) for c in record["evals"]}
     record["planar"], record["extent"] = _task_geometry(record["task"])
     return record

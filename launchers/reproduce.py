@@ -54,12 +54,6 @@ DEMO = {
                   record=("barrier_plus", 0.1)),
 }
 PAPER_SEEDS = (0, 1, 2)
-# The recorded perturbed world (an evaluation condition and a level). nav2d: the barrier at
-# D = 0.1 m, which stops a straight line; the best untouched detour costs 0.94 (docs/tasks.md).
-RECORD_LEVEL = {"nav2d": ("barrier_plus", 0.1), "cheetah_goal": ("obstacle", 0.2),
-                "walker_velocity": ("force", 50.0), "hopper_velocity": ("force", 50.0)}
-
-
 # Config keys reproduce sets itself: a --config override of them is refused.
 FIXED_KEYS = {
     "task": "use --task", "method": "use --methods", "seed": "use --seeds",
@@ -115,7 +109,7 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         conditions = p["conditions"]
     else:
         overrides, default_methods = {}, _default_methods()
-        default_seeds, rec = PAPER_SEEDS, RECORD_LEVEL[task]
+        default_seeds, rec = PAPER_SEEDS, configs.PROTOCOLS[task].record
         conditions = tuple(configs.eval_conditions(task))
     methods = tuple(methods or default_methods)
     for m in methods:

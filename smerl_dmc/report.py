@@ -9,6 +9,12 @@ the record (this module knows no method, task or perturbation by name):
   (matplotlib keyword arguments of its curves; default: matplotlib's), ``method_order`` (the
   methods' order in tables and figures; default: after every ordered method, by name);
 - ``xlabels``: ``{condition: level axis label}`` (default: the condition's name);
+- ``featured``: the run's method is the one under study (default False). Its runs get the
+  per-latent tables in the summary (Tables 4-5, the lowest seed of each group), the
+  sub-optimality figure and the ε of the passing-cost figure; its groups are compared with every
+  other group by probability of improvement, and its sensitivity figures carry no method suffix;
+- ``latent_tables``: write the run's ``latents_*.md`` tables (default True; False for a method
+  with one policy, where there is nothing to select);
 - ``planar`` (the task moves in the x-y plane: paths are drawn from above, one panel per
   recording; default False) and ``extent`` (``(x0, x1, y0, y1)`` of a planar path figure, or
   None: matplotlib's).
@@ -168,9 +174,14 @@ def run_summary_table(runs: Iterable[dict]) -> str:
                      f"{det[z]:.2f}" if z < len(det) else "—",
                      f"{sto[z]:.2f}" if z < len(sto) else "—",
                      f"{t['mean_return']:.2f}" if t else "—",
-                     f"{gate:.0%}" if gate is not None and r["method"] == "smerl" else "—"]
+                     f"{gate:.0%}" if gate is not None and _gated(r) else "—"]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
+
+
+def _gated(record: dict) -> bool:
+    """Whether the run's agent config has SMERL's gate on (its gate fraction means something)."""
+    return bool(((record.get("config") or {}).get("agent") or {}).get("gate"))
 
 
 def _method_order(record: dict) -> float:
@@ -313,6 +324,7 @@ def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
                            "label": label, "method_label": name,
                            "method_style": dict(rs[0].get("method_style") or {}),
                            "method_order": rs[0].get("method_order"),
+                           "featured": bool(rs[0].get("featured")),
                            "runs": sorted(group_runs, key=lambda r: r["seed"])})
     return sorted(groups, key=lambda g: (g["task"], _method_order(g), g["method"],
                                          [_sort_value(v) for v in g["identity"].values()]))
@@ -320,8 +332,8 @@ def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
 
 def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
     """{group id: {"label", "method", "identity", "levels", "per_seed" [S, L], "mean", "std",
-    "ci_lo", "ci_hi", "seeds", "workdirs", "method_label", "method_style", "xlabel"}}: per run
-    group (``run_groups``) holding an evaluation of ``perturbation``, its seeds' reported returns
+    "ci_lo", "ci_hi", "seeds", "workdirs", "method_label", "method_style", "featured", "xlabel"}}:
+    per run group (``run_groups``) holding an evaluation of ``perturbation``, its seeds' reported returns
     and their statistics (only seeds are averaged), in the groups' order; ``xlabel`` is the
     level axis label of ``perturbation`` (the runs' ``xlabels``, else its name)."""
     runs = list(runs)
@@ -350,6 +362,7 @@ def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
             "ci_hi": np.array([c[1] for c in cis]),
             "method_label": g["method_label"],
             "method_style": g["method_style"],
+            "featured": g["featured"],
             "xlabel": (rs[0].get("xlabels") or {}).get(perturbation, perturbation),
         }
     return out
@@ -442,10 +455,10 @@ def rliable_statistics(agg: dict, *, reps: int = 2000, seed: int = 0) -> dict:
            for gid, x in scores.items()}
     poi = {}
     for x in agg:
-        if agg[x]["method"] != "smerl":
+        if not agg[x].get("featured"):
             continue
         for y in agg:
-            if agg[y]["method"] != "smerl":
+            if not agg[y].get("featured"):
                 poi[(x, y)] = estimate([scores[x], scores[y]], lambda a, b: np.array(
                     [metrics.probability_of_improvement(a, b)]))
     return {"iqm": iqm, "poi": poi, "scores": scores, "reps": reps}
@@ -532,7 +545,7 @@ def epsilon(runs: Iterable[dict], task: str) -> tuple[float, float] | None:
     (None without a SMERL run that holds R_SAC; ValueError if they disagree)."""
     found = {(float(r["eps_fraction"]) * abs(float(r["r_sac"])),
               float(r["r_sac"]) - float(r["eps_fraction"]) * abs(float(r["r_sac"])))
-             for r in runs if r["task"] == task and r["method"] == "smerl"
+             for r in runs if r["task"] == task and r.get("featured")
              and r.get("r_sac") is not None and r.get("eps_fraction")}
     if len(found) > 1:
         raise ValueError(f"{task}: SMERL runs with different R_SAC or ε: {sorted(found)}")
@@ -649,7 +662,7 @@ def suboptimality_points(runs: Iterable[dict], task: str, perturbation: str):
     """(sub-optimality on the unperturbed task, reported return) per level and SMERL run."""
     xs, ys = [], []
     for r in runs:
-        if r["task"] != task or r["method"] != "smerl" or perturbation not in r["evals"]:
+        if r["task"] != task or not r.get("featured") or perturbation not in r["evals"]:
             continue
         ev = r["evals"][perturbation]
         base = ev.get("unperturbed_select_means")
@@ -666,6 +679,8 @@ def suboptimality_plot(runs, task, perturbation, path) -> str | None:
     xs, ys = suboptimality_points(runs, task, perturbation)
     if len(xs) == 0:
         return None
+    name = next(r.get("method_label") or r["method"] for r in runs
+                if r["task"] == task and r.get("featured"))
     import matplotlib
 
     matplotlib.use("Agg")
@@ -674,7 +689,7 @@ def suboptimality_plot(runs, task, perturbation, path) -> str | None:
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.scatter(xs, ys, color="black", marker="x")
     ax.set_xlabel("sub-optimality on the train task: max_z R(z) − R(selected)")
-    ax.set_ylabel("SMERL reported return")
+    ax.set_ylabel(f"{name} reported return")
     ax.set_title(f"{task} + {condition_label(perturbation)}")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
@@ -690,7 +705,7 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
     (``agent.eps_fraction``), one figure per swept key, with one panel per combination of the
     group's other varying values that holds at least two values of the key, a curve per value
     (mean over its seeds, ±0.5 std band). Files
-    ``sensitivity_<task>_<perturbation>_{alpha,eps}.png`` for SMERL,
+    ``sensitivity_<task>_<perturbation>_{alpha,eps}.png`` for the featured method (SMERL),
     ``sensitivity_<task>_<perturbation>_<method>_{alpha,eps}.png`` otherwise."""
     import matplotlib
 
@@ -729,8 +744,8 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
                 ax.set_ylabel("episode return (selected latent)")
                 ax.legend(fontsize=8)
             fig.tight_layout()
-            stem = f"sensitivity_{task}_{perturbation}" + ("" if method == "smerl"
-                                                           else f"_{method}")
+            featured = next(iter(mine.values())).get("featured")
+            stem = f"sensitivity_{task}_{perturbation}" + ("" if featured else f"_{method}")
             path = os.path.join(out, f"{stem}_{tag}.png")
             fig.savefig(path, dpi=120)
             plt.close(fig)
@@ -830,7 +845,7 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
             written["png"].append(sub)
         written["png"].extend(sensitivity_plots(runs, task, pert, out))
         for r in runs:
-            if r["task"] == task and pert in r["evals"] and r["method"] != "sac":
+            if r["task"] == task and pert in r["evals"] and r.get("latent_tables", True):
                 table = latent_table(r, pert)
                 p = os.path.join(out, f"latents_{task}_{pert}_{r['label']}.md")
                 with open(p, "w") as f:
@@ -838,7 +853,7 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
                 written["md"].append(p)
         # Tables 4-5 in the summary: each SMERL group's lowest seed (seed 0 where it ran)
         for a in agg.values():
-            if a["method"] == "smerl":
+            if a.get("featured"):
                 first = a["workdirs"][int(np.argmin(a["seeds"]))]
                 md.append(latent_table(next(r for r in runs if r["workdir"] == first), pert))
     if any(r.get("final") for r in runs):

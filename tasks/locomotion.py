@@ -1,6 +1,6 @@
 """Locomotion tasks on the dm_control.suite robots: cheetah_goal, walker_velocity, hopper_velocity.
 
-Rewards and terminations follow the official SMERL environments (official_smerl_code.md §3):
+Rewards and terminations follow the official SMERL repository's environments:
 
 - ``cheetah_goal``: reward ``-|x - 3|``, terminate when ``|x - 3| < 0.5``; 500 steps of 0.05 s.
 - ``walker_velocity`` / ``hopper_velocity``: reward ``min(v_x, 5) + 1 - 1e-3 * |ctrl|^2`` with

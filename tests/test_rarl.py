@@ -12,7 +12,8 @@ import torch
 import agents
 import tasks
 from agents import trpo
-from agents.rarl import PLAYERS, RarlAgent, RarlConfig, rarl_config
+from agents.rarl import PLAYERS, RarlAgent, RarlConfig
+from launchers import configs
 from smerl_dmc import checkpoint
 from smerl_dmc.checkpoint import CheckpointError
 from smerl_dmc.loop import EnvironmentLoop
@@ -36,9 +37,7 @@ def _torso(env):
 def _preset(task, **overrides):
     """The task's RARL preset as launchers/configs.py builds it (the robot's adversary bound,
     the task's episode length)."""
-    spec = tasks.spec(task)
-    return rarl_config(task, adversary_bound=spec.robot("dm").adversary.bound,
-                       max_episode_steps=spec.episode_steps, **overrides)
+    return RarlConfig.from_dict(configs.agent_config(task, "rarl", **overrides))
 
 
 # ============================================================================ the hook
@@ -426,7 +425,7 @@ def test_configs_and_construction_errors():
     with pytest.raises(ValueError, match="max_kl"):
         _preset("nav2d", max_kl=0.0)
     with pytest.raises(ValueError, match="unknown task"):
-        rarl_config("moon", adversary_bound=5.0, max_episode_steps=100)
+        configs.get_config("moon", "rarl")
     with pytest.raises(ValueError, match="adversary=<bound>"):
         RarlAgent(tasks.load("nav2d"), _preset("nav2d"), seed=0)
     with pytest.raises(ValueError, match="adversary bound is 5.0"):
