@@ -333,9 +333,10 @@ def run_groups(runs: Iterable[dict], task: str | None = None) -> list[dict]:
 def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
     """{group id: {"label", "method", "identity", "levels", "per_seed" [S, L], "mean", "std",
     "ci_lo", "ci_hi", "seeds", "workdirs", "method_label", "method_style", "featured", "xlabel"}}:
-    per run group (``run_groups``) holding an evaluation of ``perturbation``, its seeds' reported returns
-    and their statistics (only seeds are averaged), in the groups' order; ``xlabel`` is the
-    level axis label of ``perturbation`` (the runs' ``xlabels``, else its name)."""
+    per run group (``run_groups``) holding an evaluation of ``perturbation``, its seeds'
+    reported returns and their statistics (only seeds are averaged), in the groups' order;
+    ``xlabel`` is the level axis label of ``perturbation`` (the runs' ``xlabels``, else its
+    name)."""
     runs = list(runs)
     out = {}
     for g in run_groups(runs, task):
