@@ -40,6 +40,8 @@ class Protocol:
         agents.DiversityConfig.
       rarl: per-task overrides of agents.RarlConfig's defaults (RARL's adversary bound is the
         robot's, its episode length the task's: both from ``tasks.spec(task)``).
+      env: the tasks.load options of training and evaluation (``config.env``): the robot kind
+        of a task with more than one (docs/tasks.md: which robot the presets use and why).
     """
 
     budget: int
@@ -48,6 +50,12 @@ class Protocol:
     record: tuple[str, float]
     agent: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     rarl: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    env: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+
+    @property
+    def robot(self) -> str:
+        """The robot kind the preset trains and evaluates."""
+        return self.env.get("robot", "dm")
 
     def check(self, task: str) -> None:
         """ValueError unless every condition names a perturbation and options of ``task``."""
@@ -93,10 +101,13 @@ PROTOCOLS = {
         }),
     "cheetah_goal": Protocol(budget=200_000, checkpoint_every=20_000,
                              eval_conditions=_locomotion_conditions(), record=("obstacle", 0.2)),
+    # the paper's walker and hopper: Gym's models (the dm ones cannot do the task; docs/tasks.md)
     "walker_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
-                                eval_conditions=_locomotion_conditions(), record=("force", 50.0)),
+                                eval_conditions=_locomotion_conditions(), record=("force", 50.0),
+                                env={"robot": "gym"}),
     "hopper_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
-                                eval_conditions=_locomotion_conditions(), record=("force", 50.0)),
+                                eval_conditions=_locomotion_conditions(), record=("force", 50.0),
+                                env={"robot": "gym"}),
 }
 if set(PROTOCOLS) != set(tasks.TASKS):
     raise ValueError(f"launchers/configs.py PROTOCOLS must have one row per task: tasks without "
@@ -150,7 +161,7 @@ def agent_config(task: str, method: str, **overrides) -> dict:
     """The agent section: the method's preset, the task's paper values, then ``overrides``."""
     if methods.get(method).family == agents.RARL:  # RARL's preset is per task (agents/rarl.py)
         return agents.rarl_config(
-            task, adversary_bound=tasks.spec(task).robot("dm").adversary.bound,
+            task, adversary_bound=tasks.spec(task).robot(PROTOCOLS[task].robot).adversary.bound,
             max_episode_steps=EPISODE_STEPS[task],
             **{**PROTOCOLS[task].rarl, **overrides}).to_dict()
     values = {**TASK_AGENT[task], "max_episode_steps": EPISODE_STEPS[task], **overrides}
@@ -173,7 +184,7 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
     c.r_sac_episodes = 20            # fresh stochastic episodes per latent in final.json; for
                                      # SAC seed 0 their mean is R_SAC (docs/protocol.md)
     c.agent = ml_collections.ConfigDict(agent_config(task, method))
-    c.env = ml_collections.ConfigDict()  # extra tasks.load options for training
+    c.env = ml_collections.ConfigDict(dict(PROTOCOLS[task].env))  # tasks.load options (robot)
     c.eval = ml_collections.ConfigDict({
         "n_select": 5,               # deterministic episodes per latent to select the best
         "n_report": 5,               # fresh episodes of the selected latent, reported

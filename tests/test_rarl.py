@@ -170,7 +170,9 @@ def test_evaluation_envs_have_no_adversary():
     train_env = runs.make_env(config, seed=0)
     agent = runs.make_agent(config, train_env)
     assert train_env.adversary is agent.adversary_hook
-    assert train_env.adversary.bound == config.agent.adversary_bound == 6.0
+    # the preset's robot is Gym's walker, whose adversary bound is the authors' 5 N
+    assert config.env.robot == "gym"
+    assert train_env.adversary.bound == config.agent.adversary_bound == 5.0
     for pert in tasks.PERTURBATIONS["walker_velocity"]:
         level = float(tasks.levels("walker_velocity", pert)[1])
         env = runs.eval_env_factory(config, pert)(level, 0)
@@ -416,8 +418,9 @@ def test_configs_and_construction_errors():
     from launchers import configs
 
     presets = {t: configs.agent_config(t, "rarl") for t in tasks.TASKS}
+    # the preset robot's bound: nav2d's point, the dm cheetah, Gym's walker and hopper
     assert {t: p["adversary_bound"] for t, p in presets.items()} == {
-        "nav2d": 50.0, "cheetah_goal": 5.0, "walker_velocity": 6.0, "hopper_velocity": 3.9}
+        "nav2d": 50.0, "cheetah_goal": 5.0, "walker_velocity": 5.0, "hopper_velocity": 5.0}
     assert {t: p["max_episode_steps"] for t, p in presets.items()} == {
         "nav2d": 100, "cheetah_goal": 500, "walker_velocity": 200, "hopper_velocity": 200}
     with pytest.raises(ValueError, match="unknown RarlConfig field"):
