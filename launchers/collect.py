@@ -8,8 +8,9 @@ reads either), ``eval/*.json``, ``checkpoints/policy.pt`` (the trained networks:
 evaluate, record or report again without retraining) and ``recordings/*.paths.npz`` (the report's
 path figures). Never the training checkpoint ``latest.pt`` (it holds the replay buffer), TensorBoard
 events or ``.rrd`` recordings. From the root itself: ``r_sac.json``, ``reproduce.json``,
-``sweep.json``, ``logs/`` and ``report/``. Unfinished runs are skipped and named. Files are
-copied only when new or changed, so collecting again as more runs finish is cheap.
+``sweep.json``, ``logs/`` (but not an unfinished run's logs) and ``report/``. Unfinished runs are
+skipped and named. Files are copied only when new or changed, so collecting again as more runs
+finish is cheap.
 """
 
 from __future__ import annotations
@@ -91,7 +92,10 @@ def collect(root: str, out: str) -> dict:
             copied += _copy(os.path.join(root, rel), os.path.join(out, rel))
     for d in ROOT_DIRS:
         for src in sorted(glob.glob(os.path.join(root, d, "**", "*"), recursive=True)):
-            if os.path.isfile(src):
+            # an unfinished run's logs (<run>.log, <run>.eval-<condition>.log) wait for its end
+            base = os.path.basename(src)
+            if os.path.isfile(src) and not any(base == f"{u}.log" or base.startswith(f"{u}.eval-")
+                                               for u in unfinished):
                 copied += _copy(src, os.path.join(out, os.path.relpath(src, root)))
     print(f"collected {len(finished)} finished runs into {out} ({copied} files written)"
           + (f"; not finished, skipped: {', '.join(unfinished)}" if unfinished else ""),

@@ -37,6 +37,7 @@ def test_collect_copies_what_a_result_needs_and_nothing_else(tmp_path):
     (root / "r_sac.json").write_text('{"r_sac": -7.7}')
     (root / "logs").mkdir()
     (root / "logs" / "sac-s0.log").write_text("log")
+    (root / "logs" / "sac-s1.log").write_text("half a log")  # unfinished: not collected
     out = tmp_path / "results"
     got = collect.collect(str(root), str(out))
     assert got["finished"] == ["sac-s0"] and got["unfinished"] == ["sac-s1"]
