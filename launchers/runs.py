@@ -238,7 +238,9 @@ def config_from_json(data: dict) -> ml_collections.ConfigDict:
     base = configs.get_config(data["task"], data["method"])
     merged = json.loads(base.to_json())
     for key, value in data.items():
-        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+        # config.env is the run's tasks.load options as saved: an option it does not name took
+        # the task's default when the run was made (a preset's env may have changed since)
+        if isinstance(value, dict) and isinstance(merged.get(key), dict) and key != "env":
             merged[key].update(value)
         else:
             merged[key] = value

@@ -321,3 +321,22 @@ def test_reproduce_forwards_overrides_to_every_training_run(tmp_path):
     assert "was trained with config.total_steps=300, this command asks for 400" in \
         one_line_error(proc)
     assert os.path.getmtime(root / "reproduce.json") == mtime
+
+
+def test_a_saved_env_section_is_kept_as_saved_not_merged_with_the_presets():
+    """A run saved before a preset gained an env option (walker_velocity's robot="gym") took
+    the task's default then: loading it must not give it the preset's robot."""
+    import tasks
+    from launchers import configs, runs
+
+    config = configs.get_config("walker_velocity", "sac")
+    assert config.env.robot == "gym"
+    old = {**runs.config_to_json(config), "env": {}}
+    loaded = runs.config_from_json(old)
+    assert loaded.env.to_dict() == {}
+    def mass(env):  # the dm walker weighs 28.54 kg, Gym's 23.68 kg (docs/tasks.md)
+        return float(env.physics.model.body_mass.sum())
+
+    assert mass(runs.make_env(loaded, seed=0)) == mass(tasks.load("walker_velocity", robot="dm"))
+    assert mass(runs.make_env(config, seed=0)) == mass(tasks.load("walker_velocity", robot="gym"))
+    assert runs.config_from_json(runs.config_to_json(config)).env.to_dict() == {"robot": "gym"}
