@@ -20,6 +20,8 @@ A plain reference implementation of the same update lives in tests/test_agents_r
 from __future__ import annotations
 
 import copy
+import dataclasses
+import functools
 import math
 from collections.abc import Mapping
 from typing import Any
@@ -29,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from dm_env import specs
+from torch import nn
 
 from agents.config import DiversityConfig
 from smerl_dmc import observations
@@ -44,6 +47,133 @@ STAT_KEYS = ("critic_loss", "actor_loss", "temperature_loss", "temperature", "en
 # Config fields that fix the shapes of the networks and the buffer: a checkpoint must agree.
 _STRUCTURAL = ("num_latents", "hidden_sizes", "discriminator_hidden_sizes", "observation_keys",
                "discriminator_keys")
+
+
+@dataclasses.dataclass(frozen=True)
+class UpdateTerms:
+    """The static shape of the update: which terms exist, and constants every member shares."""
+
+    policy_dim: int                 # leading observation columns the policy and critics see
+    train_discriminator: bool       # K > 1
+    diversity: bool                 # the intrinsic reward enters the SAC reward
+    gamma: float
+    bf16: bool                      # bf16 autocast of the forward passes
+    eye: torch.Tensor               # [K, K], one-hot latents
+    disc_cols: torch.Tensor | None  # discriminator columns of the observation (None: all)
+    nan: torch.Tensor
+    zero: torch.Tensor
+
+
+class Networks(nn.Module):
+    """Everything the update trains, in one module: policy, twin critics and their Polyak
+    targets, discriminator, log temperature. Calling it computes the SMERL losses
+    (``smerl_losses``); agents/population.py stacks several members' and vmaps the call."""
+
+    def __init__(self, policy_net: TanhGaussianPolicy, critic: EnsembleMLP,
+                 discriminator: Discriminator, log_temperature: torch.Tensor):
+        super().__init__()
+        self.policy_net = policy_net
+        self.critic = critic
+        self.discriminator = discriminator
+        self.target_critic = copy.deepcopy(critic).requires_grad_(False)
+        self.log_temperature = nn.Parameter(log_temperature)
+
+    def forward(self, batch: Batch, noise: torch.Tensor, coef: Mapping[str, Any],
+                terms: UpdateTerms) -> tuple[torch.Tensor, torch.Tensor]:
+        return smerl_losses(self, batch, noise, coef, terms)
+
+
+def _autocast(terms: UpdateTerms, device: torch.device):
+    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=terms.bf16)
+
+
+def _disc_input(obs: torch.Tensor, terms: UpdateTerms) -> torch.Tensor:
+    return obs if terms.disc_cols is None else obs.index_select(-1, terms.disc_cols)
+
+
+def training_reward(nets: Networks, batch: Batch, coef: Mapping[str, Any], terms: UpdateTerms
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """(reward, intrinsic, gate) ``[B]`` each, for a minibatch:
+
+    reward = task_weight * r + gate * intrinsic,  intrinsic = alpha (log q(z|s') - log p(z))
+
+    computed now with the current discriminator (never stored). gate is 1 for DIAYN and
+    SAC+DIAYN, 1[episode complete and its own final task return >= threshold] for SMERL;
+    SAC and SAC-K have no intrinsic part (intrinsic and gate are NaN there, for the stats).
+    """
+    reward = coef["task_weight"] * batch.reward
+    if not terms.diversity:
+        nan = terms.nan.expand_as(reward)
+        return reward, nan, nan
+    with torch.no_grad(), _autocast(terms, reward.device):
+        log_q_next = nets.discriminator.log_prob(_disc_input(batch.next_obs, terms),
+                                                 batch.latent)
+    intrinsic = coef["alpha"] * (log_q_next + coef["log_k"])
+    # SMERL: the episode's own final task return against R_SAC - epsilon; always open for
+    # DIAYN and SAC+DIAYN (threshold -inf, gate_always).
+    gate = ((batch.episode_complete | coef["gate_always"])
+            & (batch.episode_return >= coef["threshold"])).to(intrinsic.dtype)
+    return reward + gate * intrinsic, intrinsic, gate
+
+
+def smerl_losses(nets: Networks, batch: Batch, noise: torch.Tensor, coef: Mapping[str, Any],
+                 terms: UpdateTerms) -> tuple[torch.Tensor, torch.Tensor]:
+    """Steps 1-5 of the update on one minibatch: ``(total loss, statistics vector)``.
+
+    Written for one agent; ``coef``'s numbers may be Python numbers (one agent) or 0-dim
+    tensors (a population member under ``torch.func.vmap``). The detaches keep each loss's
+    gradient on its own parameters, so one backward pass of the total gives every network
+    its own loss's gradient.
+    """
+    d = terms.policy_dim
+    z = batch.latent
+    onehot = terms.eye[z]
+    obs_z = torch.cat([batch.obs[:, :d], onehot], dim=1)            # policy input at s
+    next_obs_z = torch.cat([batch.next_obs[:, :d], onehot], dim=1)  # policy input at s'
+    temperature = nets.log_temperature.detach().exp()
+    autocast = functools.partial(_autocast, terms, obs_z.device)
+
+    # 1. Reward: task part + gated intrinsic part (see training_reward).
+    reward, intrinsic, gate = training_reward(nets, batch, coef, terms)
+
+    # 2. Discriminator: cross-entropy of q(z|s_t) on every stored transition (no gate).
+    disc_loss = disc_acc = terms.zero
+    if terms.train_discriminator:
+        with autocast():
+            logits = nets.discriminator(_disc_input(batch.obs, terms))
+        disc_loss = F.cross_entropy(logits, z)
+        disc_acc = (logits.detach().argmax(-1) == z).float().mean()
+
+    # 3. Twin critics: soft TD(0) error against the target critics; truncation bootstraps
+    #    (discount 1), termination does not (discount 0).
+    with torch.no_grad(), autocast():
+        next_action, next_log_prob = nets.policy_net.sample(next_obs_z, noise[1])
+        q_next = nets.target_critic(torch.cat([next_obs_z, next_action], 1)).float()
+        soft_v_next = q_next.min(0).values.squeeze(-1) - temperature * next_log_prob
+        target = reward + terms.gamma * batch.discount * soft_v_next
+    with autocast():
+        q = nets.critic(torch.cat([obs_z, batch.action], 1)).float().squeeze(-1)  # [2, B]
+    critic_loss = (q - target).square().mean(1).sum()
+
+    # 4. Policy: reparameterised actions through the critics with detached weights (the
+    #    gradient reaches the policy only).
+    with autocast():
+        action, log_prob = nets.policy_net.sample(obs_z, noise[0])
+        q_pi = nets.critic(torch.cat([obs_z, action], 1), detach_params=True).float()
+    actor_loss = (temperature * log_prob - q_pi.min(0).values.squeeze(-1)).mean()
+
+    # 5. Temperature: keep the policy's entropy near the target -|A|.
+    log_prob = log_prob.detach()
+    temperature_loss = -(nets.log_temperature * (log_prob + coef["target_entropy"])).mean()
+
+    total = disc_loss + critic_loss + actor_loss + temperature_loss
+    if not terms.train_discriminator:
+        disc_loss = disc_acc = terms.nan
+    stats = torch.stack([
+        critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(), temperature,
+        -log_prob.mean(), disc_loss.detach(), disc_acc, q.detach().mean(),
+        reward.mean(), intrinsic.mean(), gate.mean()]).float()
+    return total, stats
 
 
 class LatentPolicy:
@@ -120,9 +250,10 @@ class DiversityAgent:
         self.policy_net.to(self.device)
         self.critic.to(self.device)
         self.discriminator.to(self.device)
-        self.target_critic = copy.deepcopy(self.critic).requires_grad_(False)
-        self.log_temperature = torch.tensor(math.log(cfg.init_temperature), device=self.device,
-                                            requires_grad=True)
+        self.nets = Networks(self.policy_net, self.critic, self.discriminator,
+                             torch.tensor(math.log(cfg.init_temperature), device=self.device))
+        self.target_critic = self.nets.target_critic
+        self.log_temperature = self.nets.log_temperature
         # One fused Adam over every trained tensor (all share lr 3e-4; Adam is per-element, so
         # this is the same as one optimiser per network, minus the per-call overhead).
         self.optimizer = torch.optim.Adam(
@@ -133,6 +264,17 @@ class DiversityAgent:
         self._target_params = list(self.target_critic.parameters())
         self._eye = torch.eye(k, device=self.device)
         self._train_discriminator = k > 1
+        # What the update computes (static) and the numbers it weighs its terms with.
+        self.terms = UpdateTerms(
+            policy_dim=d, train_discriminator=self._train_discriminator,
+            diversity=cfg.diversity, gamma=cfg.gamma, bf16=cfg.bf16, eye=self._eye,
+            disc_cols=None if self._disc_all else self._disc_cols,
+            nan=torch.tensor(float("nan"), device=self.device),
+            zero=torch.zeros((), device=self.device))
+        self.coefficients = {
+            "task_weight": cfg.task_weight, "alpha": cfg.alpha, "log_k": self._log_k,
+            "target_entropy": self._target_entropy}
+        self.threshold = self._threshold  # the gate's numbers (see the setter)
         # update()'s keys that are numbers whenever learning runs (a NaN there is divergence;
         # the others are NaN by design for some methods): smerl_dmc.loop checks them.
         self.finite_stat_keys = tuple(
@@ -154,8 +296,6 @@ class DiversityAgent:
                                    max_episodes=cfg.buffer_episodes, device=self.device)
         self._act_in = np.zeros((1, d + k), dtype=np.float32)    # [obs | onehot(z)] for acting
         self._act_in_t = torch.from_numpy(self._act_in)
-        self._nan = torch.tensor(float("nan"), device=self.device)
-        self._zero = torch.zeros((), device=self.device)
 
         # ---- counters and the running episode ------------------------------------------------
         self.env_steps = 0
@@ -181,6 +321,15 @@ class DiversityAgent:
     def threshold(self) -> float | None:
         """The gate's return threshold (None when the gate is off)."""
         return self._threshold
+
+    @threshold.setter
+    def threshold(self, value: float | None) -> None:
+        """Sets the gate's threshold (None: always open, as for DIAYN and SAC+DIAYN). The gate
+        is open when (the episode is complete or the gate is always open) and its final task
+        return >= threshold: always open is threshold -inf with ``gate_always``."""
+        self._threshold = None if value is None else float(value)
+        self.coefficients["threshold"] = -math.inf if value is None else float(value)
+        self.coefficients["gate_always"] = value is None
 
     # =========================================================================== observations
     def flatten(self, observation) -> np.ndarray:
@@ -285,92 +434,27 @@ class DiversityAgent:
         return dict(zip(STAT_KEYS, stats.tolist(), strict=True))
 
     def training_reward(self, batch: Batch) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(reward, intrinsic, gate) ``[B]`` each, for a minibatch:
-
-        reward = task_weight * r + gate * intrinsic,  intrinsic = alpha (log q(z|s') - log p(z))
-
-        computed now with the current discriminator (never stored). gate is 1 for DIAYN and
-        SAC+DIAYN, 1[episode complete and its own final task return >= threshold] for SMERL;
-        SAC and SAC-K have no intrinsic part (intrinsic and gate are NaN there, for the stats).
-        """
-        cfg = self.config
-        reward = cfg.task_weight * batch.reward
-        if not cfg.diversity:
-            nan = self._nan.expand_as(reward)
-            return reward, nan, nan
-        with torch.no_grad(), self._autocast():
-            log_q_next = self.discriminator.log_prob(self._disc_input(batch.next_obs),
-                                                     batch.latent)
-        intrinsic = cfg.alpha * (log_q_next + self._log_k)
-        if self._threshold is None:  # DIAYN, SAC+DIAYN: always on
-            gate = torch.ones_like(intrinsic)
-        else:  # SMERL: the episode's own final task return against R_SAC - epsilon
-            gate = (batch.episode_complete
-                    & (batch.episode_return >= self._threshold)).to(intrinsic.dtype)
-        return reward + gate * intrinsic, intrinsic, gate
+        """(reward, intrinsic, gate) ``[B]`` each, for a minibatch (``training_reward``)."""
+        return training_reward(self.nets, batch, self.coefficients, self.terms)
 
     def sgd_step(self, batch: Batch, noise: torch.Tensor) -> torch.Tensor:
         """One SMERL gradient step on a minibatch; ``noise[0]`` / ``noise[1]`` reparameterise
         the policy's actions at s / s'. Returns the statistics vector (``STAT_KEYS``).
 
-        All losses are computed from the same (pre-step) parameters and minimised by one
-        backward pass and one Adam step: the detaches below keep each loss's gradient on its
-        own parameters, so this equals four separate Adam steps taken simultaneously.
+        The losses (``smerl_losses``, steps 1-5) are all computed from the same (pre-step)
+        parameters and minimised by one backward pass and one Adam step: the detaches there
+        keep each loss's gradient on its own parameters, so this equals four separate Adam
+        steps taken simultaneously.
         """
-        cfg = self.config
-        d = self._policy_dim
-        z = batch.latent
-        onehot = self._eye[z]
-        obs_z = torch.cat([batch.obs[:, :d], onehot], dim=1)            # policy input at s
-        next_obs_z = torch.cat([batch.next_obs[:, :d], onehot], dim=1)  # policy input at s'
-        temperature = self.log_temperature.detach().exp()
-
-        # 1. Reward: task part + gated intrinsic part (see training_reward).
-        reward, intrinsic, gate = self.training_reward(batch)
-
-        # 2. Discriminator: cross-entropy of q(z|s_t) on every stored transition (no gate).
-        disc_loss = disc_acc = self._zero
-        if self._train_discriminator:
-            with self._autocast():
-                logits = self.discriminator(self._disc_input(batch.obs))
-            disc_loss = F.cross_entropy(logits, z)
-            disc_acc = (logits.detach().argmax(-1) == z).float().mean()
-
-        # 3. Twin critics: soft TD(0) error against the target critics; truncation bootstraps
-        #    (discount 1), termination does not (discount 0).
-        with torch.no_grad(), self._autocast():
-            next_action, next_log_prob = self.policy_net.sample(next_obs_z, noise[1])
-            q_next = self.target_critic(torch.cat([next_obs_z, next_action], 1)).float()
-            soft_v_next = q_next.min(0).values.squeeze(-1) - temperature * next_log_prob
-            target = reward + cfg.gamma * batch.discount * soft_v_next
-        with self._autocast():
-            q = self.critic(torch.cat([obs_z, batch.action], 1)).float().squeeze(-1)  # [2, B]
-        critic_loss = (q - target).square().mean(1).sum()
-
-        # 4. Policy: reparameterised actions through the critics with detached weights (the
-        #    gradient reaches the policy only).
-        with self._autocast():
-            action, log_prob = self.policy_net.sample(obs_z, noise[0])
-            q_pi = self.critic(torch.cat([obs_z, action], 1), detach_params=True).float()
-        actor_loss = (temperature * log_prob - q_pi.min(0).values.squeeze(-1)).mean()
-
-        # 5. Temperature: keep the policy's entropy near the target -|A|.
-        log_prob = log_prob.detach()
-        temperature_loss = -(self.log_temperature * (log_prob + self._target_entropy)).mean()
-
+        # 1-5. The losses of the discriminator, the critics, the policy and the temperature.
+        total, stats = self.nets(batch, noise, self.coefficients, self.terms)
         # 6. One backward pass and one (fused) Adam step for all of them; then Polyak targets.
         self.optimizer.zero_grad(set_to_none=True)
-        (disc_loss + critic_loss + actor_loss + temperature_loss).backward()
+        total.backward()
         self.optimizer.step()
         with torch.no_grad():
-            torch._foreach_lerp_(self._target_params, self._critic_params, cfg.tau)
-
-        if not self._train_discriminator:
-            disc_loss = disc_acc = self._nan
-        return torch.stack([
-            critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(), temperature,
-            -log_prob.mean(), disc_loss.detach(), disc_acc, q.detach().mean(),
-            reward.mean(), intrinsic.mean(), gate.mean()]).float()
+            torch._foreach_lerp_(self._target_params, self._critic_params, self.config.tau)
+        return stats
 
     # =========================================================================== evaluation
     def policy(self, latent: int, deterministic: bool = True) -> LatentPolicy:

@@ -170,8 +170,8 @@ def test_fast_update_matches_plain_reference(method):
     g = torch.Generator().manual_seed(11)
     batch = agent.buffer.sample(cfg.batch_size, g)
     if method == "smerl":  # put the threshold inside the batch: both gate values occur
-        agent._threshold = float(batch.episode_return.median())
-        opened = (batch.episode_return >= agent._threshold).float().mean()
+        agent.threshold = float(batch.episode_return.median())
+        opened = (batch.episode_return >= agent.threshold).float().mean()
         assert 0.2 < opened < 0.8
     ref = ReferenceSMERL(agent)
     noise = torch.randn((2, cfg.batch_size, 2), generator=g)
