@@ -167,22 +167,16 @@ def _diverged(workdir: str, err, last_ckpt: int | None) -> common.RunFailed:
         "with other settings (e.g. a lower config.agent.learning_rate)")
 
 
-def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
-    """Trains (or resumes) the run in ``workdir``; returns final.json's content.
-
-    Everything is checked and built (config ranges, environment, agent) before the first file
-    is written, so a refused command leaves nothing behind; then the run directory's lock
-    (``runs.RunLock``) is held until the end. A non-finite action, loss or parameter stops
-    training (``common.RunFailed``) with ``latest.pt`` still the last finite checkpoint."""
+def prepare(config, workdir: str):
+    """Checks a run's config and builds its environment and agent (UserError when they cannot
+    be built); returns ``(env, agent)``, or None for a finished run (not retrained). Writes
+    nothing."""
     runs.check_config(config)
     threads = int(config.agent.get("num_threads", 1))
     if threads > 0:  # 0 leaves torch's default
         torch.set_num_threads(threads)
     if runs.is_finished(workdir):  # (the other refusals wait for the lock: a running writer
-        final = runs.read_final(workdir)  # is what a second command should hear about first)
-        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
-              file=sys.stderr)
-        return final
+        return None                # is what a second command should hear about first)
     if config.agent.get("gate") and config.agent.get("r_sac") is None \
             and config.agent.get("threshold") is None:  # the gate needs its threshold
         raise common.UserError(f"{config.method} needs R_SAC (its gate is on): pass "
@@ -194,122 +188,186 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
         agent = runs.make_agent(config, env)
     except (ValueError, TypeError) as e:
         raise common.UserError(str(e)) from None
+    return env, agent
 
+
+def _already_trained(workdir: str) -> dict:
+    final = runs.read_final(workdir)
+    print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
+          file=sys.stderr)
+    return final
+
+
+def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
+    """Trains (or resumes) the run in ``workdir``; returns final.json's content.
+
+    Everything is checked and built (config ranges, environment, agent) before the first file
+    is written, so a refused command leaves nothing behind; then the run directory's lock
+    (``runs.RunLock``) is held until the end. A non-finite action, loss or parameter stops
+    training (``common.RunFailed``) with ``latest.pt`` still the last finite checkpoint."""
+    built = prepare(config, workdir)
+    if built is None:
+        return _already_trained(workdir)
+    env, agent = built
     # Nothing was written so far; from here on this process is the run's one writer.
     fresh = not os.path.exists(runs.config_path(workdir))
     os.makedirs(workdir, exist_ok=True)
     with runs.RunLock(workdir):
-        return _train_locked(config, workdir, env, agent, resume=resume, progress=progress,
-                             fresh=fresh)
-
-
-def _train_locked(config, workdir: str, env, agent, *, resume: bool, progress: bool,
-                  fresh: bool) -> dict:
-    final = _refuse_or_finished(workdir, resume)  # again: another writer may have finished it
-    if final is not None:
-        print(f"{workdir}: already trained ({final['env_steps']} steps); not retraining",
-              file=sys.stderr)
-        return final
-    wanted = runs.config_to_json(config)
-    if fresh and os.path.exists(runs.config_path(workdir)) \
-            and common.read_run_config(workdir) != wanted:
-        # another process started this directory meanwhile, with another config
-        raise common.UserError(f"{workdir} was started with another config; resume it without "
-                               "--config overrides")
-    ckpt_dir = os.path.join(workdir, "checkpoints")
-    for stale in files.remove_stale_temps(workdir) + files.remove_stale_temps(ckpt_dir):
-        print(f"{workdir}: removed {os.path.basename(stale)} (left by an interrupted write)",
-              file=sys.stderr)
-    os.makedirs(ckpt_dir, exist_ok=True)
-    common.atomic_write_json(runs.config_path(workdir), wanted)
-
-    ckpt_path = runs.latest_checkpoint(workdir)
-    metrics_path = os.path.join(workdir, "metrics.csv")
-    recent = collections.deque(maxlen=10)
-    start_steps = 0
-    last_ckpt = None
-    loop = EnvironmentLoop(env, agent)
-    if resume and os.path.exists(ckpt_path):
+        run = RunWriter(config, workdir, env, agent, resume=resume, progress=progress,
+                        fresh=fresh)
+        if run.final is not None:
+            return run.final
         try:
-            state = checkpoint.load(ckpt_path)
-            if not isinstance(state, dict) or state.get("kind") != TRAIN_STATE:
-                raise checkpoint.CheckpointError("not a launchers.train checkpoint")
-            loop.load_state_dict(state["loop"])
-        except checkpoint.CheckpointError as e:
-            raise common.UserError(f"{ckpt_path}: {e}") from None
-        recent.extend(state["recent_returns"])
-        start_steps = last_ckpt = loop.env_steps
-        _truncate_metrics(metrics_path, start_steps)
-        print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
-    elif os.path.exists(metrics_path):
-        os.unlink(metrics_path)
-    code_starts = runs.record_code_start(workdir, start_steps)
-    csv_log = CsvLogger(metrics_path)
-    tb = _Tensorboard(os.path.join(workdir, "tb"), purge_step=start_steps or None)
+            while not run.done:
+                run.loop.run(run.next_stop() - run.loop.env_steps)
+                run.at_stop()
+        except NonFiniteError as err:
+            raise run.diverged(err) from None
+        return run.finish()
 
-    def on_episode(row):
-        recent.append(row["task_return"])
-        csv_log.write({"row": "episode", **row})
-        tb.episode(row)
 
-    loop.on_episode = on_episode
-    total = int(config.total_steps)
-    log_every, ckpt_every = int(config.log_every), int(config.checkpoint_every)
-    t_int, steps_int = time.perf_counter(), loop.env_steps
-    label = f"{config.task}/{config.method}/s{config.seed}"
-    try:
-        while loop.env_steps < total:
-            next_log = (loop.env_steps // log_every + 1) * log_every
-            next_ckpt = (loop.env_steps // ckpt_every + 1) * ckpt_every
-            loop.run(min(next_log, next_ckpt, total) - loop.env_steps)
-            now = time.perf_counter()
-            if loop.env_steps % log_every == 0 or loop.env_steps == total:
-                sps = (loop.env_steps - steps_int) / max(now - t_int, 1e-9)
-                mean_ret = float(np.mean(recent)) if recent else float("nan")
-                csv_log.write({"row": "interval", "env_steps": loop.env_steps,
-                               "episode": loop.episodes, "steps_per_second": sps,
-                               "recent_return": mean_ret, "wall_time": loop.wall_time})
-                if progress:
-                    eta = (total - loop.env_steps) / max(sps, 1e-9)
-                    print(f"[{label}] {loop.env_steps}/{total} "
-                          f"({100 * loop.env_steps / total:.0f}%)  {sps:.0f} steps/s  "
-                          f"return(last {len(recent)}) {mean_ret:.2f}  eta {_format_eta(eta)}",
-                          file=sys.stderr, flush=True)
-                t_int, steps_int = now, loop.env_steps
-            if loop.env_steps % ckpt_every == 0 or loop.env_steps == total:
-                state = {"kind": TRAIN_STATE, "loop": loop.state_dict(),
-                         "recent_returns": list(recent)}
-                bad = _nonfinite_tensor(state["loop"]["agent"], "agent")
-                if bad:  # never overwrite the last finite checkpoint with a diverged state
-                    raise NonFiniteError(loop.env_steps, bad[0], bad[1])
-                checkpoint.save(ckpt_path, state)
-                last_ckpt = loop.env_steps
-    except NonFiniteError as err:
-        tb.close()
-        raise _diverged(workdir, err, last_ckpt) from None
-    tb.close()
-    checkpoint.save(runs.policy_checkpoint(workdir), runs.policy_state(agent))
-    returns = latent_returns(config, agent, int(config.final_episodes))
-    # Fresh stochastic episodes, the kind of episode SMERL's gate judges: for SAC seed 0 their
-    # mean is R_SAC (launchers/runs.py: r_sac_record).
-    stochastic = latent_episode_returns(config, agent, int(config.r_sac_episodes),
-                                        deterministic=False)
-    final = {"env_steps": loop.env_steps, "episodes": loop.episodes,
-             "latent_returns": returns, "mean_return": float(np.mean(returns)),
-             "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
-             "stochastic_returns": [float(r) for r in stochastic.mean(axis=1)],
-             "stochastic_episode_returns": [[float(r) for r in row] for row in stochastic],
-             # mean task return of the last (up to) 10 stochastic training episodes (null when
-             # no episode ended: JSON has no NaN)
-             "training_return": float(np.mean(recent)) if recent else None,
-             "threshold": getattr(agent, "threshold", None),
-             # the code that trained it: the commit at the end, and at every (re)start
-             "code": runs.code_version(), "code_starts": code_starts}
-    common.atomic_write_json(runs.final_path(workdir), final)
-    if progress:
-        print(f"[{label}] done: deterministic return per latent "
-              + ", ".join(f"{r:.2f}" for r in returns), file=sys.stderr)
-    return final
+class RunWriter:
+    """One run directory while its run trains (under the caller's ``runs.RunLock``).
+
+    Opening it refuses what ``train`` refuses, writes config.json, resumes the loop from
+    ``latest.pt`` (``resume``) and opens metrics.csv and TensorBoard; ``final`` is final.json's
+    content when another writer finished the run meanwhile. The trainer steps ``loop`` up to
+    ``next_stop()`` (a log interval, a checkpoint or the end) and calls ``at_stop()`` there
+    (progress line, interval row, checkpoint); ``finish()`` writes policy.pt and final.json.
+    ``before_checkpoint`` is called before each checkpoint is taken (a population writes its
+    members' optimizer state into them there).
+    """
+
+    def __init__(self, config, workdir: str, env, agent, *, resume: bool, progress: bool,
+                 fresh: bool, before_checkpoint=None):
+        self.config, self.workdir, self.agent = config, workdir, agent
+        self.progress = progress
+        self.before_checkpoint = before_checkpoint
+        self.final = _refuse_or_finished(workdir, resume)  # another writer may have finished
+        if self.final is not None:
+            _already_trained(workdir)
+            return
+        wanted = runs.config_to_json(config)
+        if fresh and os.path.exists(runs.config_path(workdir)) \
+                and common.read_run_config(workdir) != wanted:
+            # another process started this directory meanwhile, with another config
+            raise common.UserError(f"{workdir} was started with another config; resume it "
+                                   "without --config overrides")
+        ckpt_dir = os.path.join(workdir, "checkpoints")
+        for stale in files.remove_stale_temps(workdir) + files.remove_stale_temps(ckpt_dir):
+            print(f"{workdir}: removed {os.path.basename(stale)} (left by an interrupted "
+                  "write)", file=sys.stderr)
+        os.makedirs(ckpt_dir, exist_ok=True)
+        common.atomic_write_json(runs.config_path(workdir), wanted)
+
+        self.ckpt_path = ckpt_path = runs.latest_checkpoint(workdir)
+        metrics_path = os.path.join(workdir, "metrics.csv")
+        self.recent = recent = collections.deque(maxlen=10)
+        start_steps = 0
+        self.last_ckpt = None
+        self.loop = loop = EnvironmentLoop(env, agent)
+        if resume and os.path.exists(ckpt_path):
+            try:
+                state = checkpoint.load(ckpt_path)
+                if not isinstance(state, dict) or state.get("kind") != TRAIN_STATE:
+                    raise checkpoint.CheckpointError("not a launchers.train checkpoint")
+                loop.load_state_dict(state["loop"])
+            except checkpoint.CheckpointError as e:
+                raise common.UserError(f"{ckpt_path}: {e}") from None
+            recent.extend(state["recent_returns"])
+            start_steps = self.last_ckpt = loop.env_steps
+            _truncate_metrics(metrics_path, start_steps)
+            print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
+        elif os.path.exists(metrics_path):
+            os.unlink(metrics_path)
+        self.code_starts = runs.record_code_start(workdir, start_steps)
+        csv_log = self.csv_log = CsvLogger(metrics_path)
+        tb = self.tb = _Tensorboard(os.path.join(workdir, "tb"), purge_step=start_steps or None)
+
+        def on_episode(row):
+            recent.append(row["task_return"])
+            csv_log.write({"row": "episode", **row})
+            tb.episode(row)
+
+        loop.on_episode = on_episode
+        self.total = int(config.total_steps)
+        self.log_every = int(config.log_every)
+        self.ckpt_every = int(config.checkpoint_every)
+        self._t_int, self._steps_int = time.perf_counter(), loop.env_steps
+        self.label = f"{config.task}/{config.method}/s{config.seed}"
+
+    @property
+    def done(self) -> bool:
+        return self.loop.env_steps >= self.total
+
+    def next_stop(self) -> int:
+        """The env step of the next interval row, checkpoint or the end."""
+        steps = self.loop.env_steps
+        next_log = (steps // self.log_every + 1) * self.log_every
+        next_ckpt = (steps // self.ckpt_every + 1) * self.ckpt_every
+        return min(next_log, next_ckpt, self.total)
+
+    def at_stop(self) -> None:
+        """At ``next_stop()``: the interval row and progress line, the checkpoint."""
+        loop, total = self.loop, self.total
+        now = time.perf_counter()
+        if loop.env_steps % self.log_every == 0 or loop.env_steps == total:
+            sps = (loop.env_steps - self._steps_int) / max(now - self._t_int, 1e-9)
+            recent = self.recent
+            mean_ret = float(np.mean(recent)) if recent else float("nan")
+            self.csv_log.write({"row": "interval", "env_steps": loop.env_steps,
+                                "episode": loop.episodes, "steps_per_second": sps,
+                                "recent_return": mean_ret, "wall_time": loop.wall_time})
+            if self.progress:
+                eta = (total - loop.env_steps) / max(sps, 1e-9)
+                print(f"[{self.label}] {loop.env_steps}/{total} "
+                      f"({100 * loop.env_steps / total:.0f}%)  {sps:.0f} steps/s  "
+                      f"return(last {len(recent)}) {mean_ret:.2f}  eta {_format_eta(eta)}",
+                      file=sys.stderr, flush=True)
+            self._t_int, self._steps_int = now, loop.env_steps
+        if loop.env_steps % self.ckpt_every == 0 or loop.env_steps == total:
+            if self.before_checkpoint is not None:
+                self.before_checkpoint()
+            state = {"kind": TRAIN_STATE, "loop": loop.state_dict(),
+                     "recent_returns": list(self.recent)}
+            bad = _nonfinite_tensor(state["loop"]["agent"], "agent")
+            if bad:  # never overwrite the last finite checkpoint with a diverged state
+                raise NonFiniteError(loop.env_steps, bad[0], bad[1])
+            checkpoint.save(self.ckpt_path, state)
+            self.last_ckpt = loop.env_steps
+
+    def diverged(self, err: NonFiniteError) -> common.RunFailed:
+        """Closes the run after a divergence; the error to raise (diverged.json written)."""
+        self.tb.close()
+        return _diverged(self.workdir, err, self.last_ckpt)
+
+    def finish(self) -> dict:
+        """policy.pt, the final evaluation on the training task and final.json."""
+        self.tb.close()
+        config, workdir, agent, loop, recent = (self.config, self.workdir, self.agent,
+                                                self.loop, self.recent)
+        checkpoint.save(runs.policy_checkpoint(workdir), runs.policy_state(agent))
+        returns = latent_returns(config, agent, int(config.final_episodes))
+        # Fresh stochastic episodes, the kind of episode SMERL's gate judges: for SAC seed 0
+        # their mean is R_SAC (launchers/runs.py: r_sac_record).
+        stochastic = latent_episode_returns(config, agent, int(config.r_sac_episodes),
+                                            deterministic=False)
+        final = {"env_steps": loop.env_steps, "episodes": loop.episodes,
+                 "latent_returns": returns, "mean_return": float(np.mean(returns)),
+                 "best_return": float(np.max(returns)), "wall_time": loop.wall_time,
+                 "stochastic_returns": [float(r) for r in stochastic.mean(axis=1)],
+                 "stochastic_episode_returns": [[float(r) for r in row] for row in stochastic],
+                 # mean task return of the last (up to) 10 stochastic training episodes (null
+                 # when no episode ended: JSON has no NaN)
+                 "training_return": float(np.mean(recent)) if recent else None,
+                 "threshold": getattr(agent, "threshold", None),
+                 # the code that trained it: the commit at the end, and at every (re)start
+                 "code": runs.code_version(), "code_starts": self.code_starts}
+        common.atomic_write_json(runs.final_path(workdir), final)
+        if self.progress:
+            print(f"[{self.label}] done: deterministic return per latent "
+                  + ", ".join(f"{r:.2f}" for r in returns), file=sys.stderr)
+        return final
 
 
 def define_flags() -> None:
@@ -322,20 +380,14 @@ def define_flags() -> None:
     flags.DEFINE_bool("progress", True, "print a progress line every log interval")
 
 
-def main(argv, overrides: dict[str, str]):
-    """``overrides``: the command line's ``--config.KEY=text`` (common.main_with_errors)."""
-    del argv  # (positional arguments are refused by common.main_with_errors)
-    if not FLAGS.workdir:
-        raise common.UserError("--workdir is required")
-    workdir = FLAGS.workdir
-    if os.path.exists(workdir) and not os.path.isdir(workdir):
-        raise common.UserError(f"--workdir {workdir} exists and is not a directory")
-    if FLAGS.seed is not None and not 0 <= FLAGS.seed <= runs.MAX_SEED:
-        raise common.UserError(f"--seed={FLAGS.seed} is out of range; valid: 0..{runs.MAX_SEED}")
+def run_config(workdir: str, task: str | None, method: str | None, seed: int | None,
+               overrides: dict[str, str]):
+    """The config a run trains with: the saved one of an existing run directory (the command
+    must agree with it), or the preset of (task, method) with ``seed`` and ``overrides``."""
     if os.path.exists(runs.config_path(workdir)):
         saved = common.read_run_config(workdir)
         for name in ("task", "method", "seed"):
-            given = getattr(FLAGS, name)
+            given = {"task": task, "method": method, "seed": seed}[name]
             if given is not None and given != saved[name]:
                 raise common.UserError(f"{workdir} holds a run with {name}={saved[name]!r}, "
                                        f"not {given!r}")
@@ -349,15 +401,29 @@ def main(argv, overrides: dict[str, str]):
                 raise common.UserError(f"{workdir} was started with another config; "
                                        "resume it without --config overrides")
     else:
-        if FLAGS.task is None or FLAGS.method is None:
+        if task is None or method is None:
             raise common.UserError("--task and --method are required for a new run")
         import tasks
 
-        common.check_choice("task", FLAGS.task, tasks.TASKS)
-        common.check_choice("method", FLAGS.method, configs.ALL_METHODS)
-        config = configs.get_config(FLAGS.task, FLAGS.method)
-        config.seed = int(FLAGS.seed or 0)
+        common.check_choice("task", task, tasks.TASKS)
+        common.check_choice("method", method, configs.ALL_METHODS)
+        config = configs.get_config(task, method)
+        config.seed = int(seed or 0)
         config = common.apply_overrides(config, overrides)
+    return config
+
+
+def main(argv, overrides: dict[str, str]):
+    """``overrides``: the command line's ``--config.KEY=text`` (common.main_with_errors)."""
+    del argv  # (positional arguments are refused by common.main_with_errors)
+    if not FLAGS.workdir:
+        raise common.UserError("--workdir is required")
+    workdir = FLAGS.workdir
+    if os.path.exists(workdir) and not os.path.isdir(workdir):
+        raise common.UserError(f"--workdir {workdir} exists and is not a directory")
+    if FLAGS.seed is not None and not 0 <= FLAGS.seed <= runs.MAX_SEED:
+        raise common.UserError(f"--seed={FLAGS.seed} is out of range; valid: 0..{runs.MAX_SEED}")
+    config = run_config(workdir, FLAGS.task, FLAGS.method, FLAGS.seed, overrides)
     train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
 
 

@@ -98,6 +98,7 @@ class EnvironmentLoop:
         self._episode_updates = 0
         self._episode_wall = 0.0
         self._episode_steps_timed = 0
+        self._t_last = time.perf_counter()
         self._update_means = MeanAccumulator()
         # Keys of update()'s dicts, known before learning starts if the agent declares them.
         self._update_keys: tuple[str, ...] = tuple(getattr(agent, "stat_keys", ()))
@@ -105,45 +106,67 @@ class EnvironmentLoop:
     def run(self, num_steps: int) -> list[dict[str, Any]]:
         """Take ``num_steps`` environment steps; returns the episodes finished meanwhile."""
         finished = []
-        env, agent = self.env, self.agent
-        t_last = time.perf_counter()
+        agent = self.agent
+        self.start_clock()
         for _ in range(int(num_steps)):
-            if self._timestep is None or self._timestep.last():
-                self._timestep = env.reset()
-                agent.observe_first(self._timestep)
-                self._episode_return, self._episode_length, self._episode_updates = 0.0, 0, 0
-                self._episode_wall, self._episode_steps_timed = 0.0, 0
-                self._update_means.reset()
-            action = agent.select_action(self._timestep.observation)
-            if self.check_finite and not np.isfinite(action).all():
-                raise NonFiniteError(self.env_steps + 1, "action", _first_nonfinite(action))
-            self._timestep = env.step(action)
-            agent.observe(action, self._timestep)
-            stats = agent.update()
-            if stats:
-                if self.check_finite:
-                    self._check_stats(stats)
-                self._episode_updates += 1
-                self._update_means.add(stats)
-                if not self._update_keys:
-                    self._update_keys = tuple(stats)
-            self.env_steps += 1
-            self._episode_length += 1
-            self._episode_steps_timed += 1
-            self._episode_return += float(self._timestep.reward or 0.0)
-            if self._timestep.last():
-                now = time.perf_counter()
-                self._episode_wall += now - t_last
-                self.wall_time += now - t_last
-                t_last = now
-                row = self._episode_row()
+            observation = self.begin_step()
+            self.step(agent.select_action(observation))
+            row = self.end_step(agent.update())
+            if row is not None:
                 finished.append(row)
-                if self.on_episode is not None:
-                    self.on_episode(row)
-        now = time.perf_counter()
-        self._episode_wall += now - t_last
-        self.wall_time += now - t_last
+        self.stop_clock()
         return finished
+
+    # A step in three phases, so that a population (agents/population.py) can act for all its
+    # members at once between the first two and update them all at once between the last two.
+    def start_clock(self) -> None:
+        """Starts counting wall time (``run`` does; a caller driving the phases does too)."""
+        self._t_last = time.perf_counter()
+
+    def stop_clock(self) -> None:
+        now = time.perf_counter()
+        self._episode_wall += now - self._t_last
+        self.wall_time += now - self._t_last
+        self._t_last = now
+
+    def begin_step(self):
+        """Starts an episode when none is running; returns the observation to act on."""
+        if self._timestep is None or self._timestep.last():
+            self._timestep = self.env.reset()
+            self.agent.observe_first(self._timestep)
+            self._episode_return, self._episode_length, self._episode_updates = 0.0, 0, 0
+            self._episode_wall, self._episode_steps_timed = 0.0, 0
+            self._update_means.reset()
+        return self._timestep.observation
+
+    def step(self, action: np.ndarray) -> None:
+        """Steps the environment with ``action`` and lets the agent observe the transition."""
+        if self.check_finite and not np.isfinite(action).all():
+            raise NonFiniteError(self.env_steps + 1, "action", _first_nonfinite(action))
+        self._timestep = self.env.step(action)
+        self.agent.observe(action, self._timestep)
+
+    def end_step(self, stats: Mapping[str, Any] | None) -> dict[str, Any] | None:
+        """Counts the step with the update's statistics (None before learning); returns the
+        episode's row when the step ended it (and calls ``on_episode``)."""
+        if stats:
+            if self.check_finite:
+                self._check_stats(stats)
+            self._episode_updates += 1
+            self._update_means.add(stats)
+            if not self._update_keys:
+                self._update_keys = tuple(stats)
+        self.env_steps += 1
+        self._episode_length += 1
+        self._episode_steps_timed += 1
+        self._episode_return += float(self._timestep.reward or 0.0)
+        if not self._timestep.last():
+            return None
+        self.stop_clock()
+        row = self._episode_row()
+        if self.on_episode is not None:
+            self.on_episode(row)
+        return row
 
     def _check_stats(self, stats: Mapping[str, Any]) -> None:
         for key, value in stats.items():
