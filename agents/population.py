@@ -39,6 +39,7 @@ import torch
 from torch.func import functional_call, vmap
 
 from agents.diversity import STAT_KEYS, DiversityAgent, UpdateTerms
+from smerl_dmc.loop import NonFiniteError
 from smerl_dmc.replay import Batch
 
 # DiversityConfig fields members must share (shapes, the one Adam step, the update schedule).
@@ -183,6 +184,31 @@ class Population:
             action = torch.tanh(mean + log_std.exp() * noise).cpu().numpy()
         return [m._to_env_action(a)[0] if on else None
                 for m, a, on in zip(self.members, action, active, strict=True)]
+
+    def step(self, loops: Sequence, live: Sequence[bool] | None = None) -> list:
+        """One env step of every live member's ``smerl_dmc.loop.EnvironmentLoop`` (``loops[i]``
+        runs ``members[i]``): batched actions, each environment stepped, one batched update.
+        Returns per member the row of the episode the step ended, None, or the
+        ``NonFiniteError`` that stopped the member there (leave it out of later steps)."""
+        live = [True] * self.size if live is None else list(live)
+        out: list = [None] * self.size
+        observations = [loop.begin_step() if on else None
+                        for loop, on in zip(loops, live, strict=True)]
+        actions = self.select_actions(observations, live)
+        for i, (loop, action) in enumerate(zip(loops, actions, strict=True)):
+            if live[i]:
+                try:
+                    loop.step(action)
+                except NonFiniteError as err:
+                    out[i], live[i] = err, False
+        stats = self.update(live)
+        for i, loop in enumerate(loops):
+            if live[i]:
+                try:
+                    out[i] = loop.end_step(stats[i])
+                except NonFiniteError as err:
+                    out[i] = err
+        return out
 
     # ---------------------------------------------------------------------------- learning
     def ready(self) -> list[bool]:

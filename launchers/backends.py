@@ -151,6 +151,21 @@ def define_flags(flags, parallel_help: str) -> None:
     flags.DEFINE_string("ray_address", None, "Ray cluster address (default $RAY_ADDRESS, else a "
                         "local Ray for this command)")
     flags.DEFINE_float("gpus_per_run", 0.0, "ray: GPUs per run")
+    flags.DEFINE_enum("trainer", "train", ["train", "population"],
+                      "train: one launchers.train process per run; population: compatible runs "
+                      "(same task, K, sizes, shared hyper-parameters) in one launchers.population "
+                      "process each, updated as one batch (RARL runs stay on train)")
+    flags.DEFINE_integer("population_size", 15, "population: most members per process")
+
+
+def population_size(FLAGS) -> int | None:
+    """The largest population the flags ask for, or None for one process per run."""
+    if FLAGS.trainer != "population":
+        return None
+    if FLAGS.population_size < 1:
+        raise common.UserError(f"--population_size={FLAGS.population_size} is out of range; "
+                               "valid: >= 1")
+    return FLAGS.population_size
 
 
 def from_flags(FLAGS):

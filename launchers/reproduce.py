@@ -138,9 +138,11 @@ def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | No
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
               seeds=None, parallel: int | None = None, config_overrides: dict | None = None,
-              backend=None) -> dict:
+              backend=None, population_size: int | None = None) -> dict:
     """The protocol (module docstring) on ``backend`` (default: the local pool, ``parallel``
-    runs at a time), through the same grid runner as launchers.sweep."""
+    runs at a time), through the same grid runner as launchers.sweep; ``population_size``:
+    stage 2 trains compatible runs as populations (launchers.population) of at most that
+    many members."""
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -160,10 +162,12 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     with sweep.holding(root):
         return sweep.run_interruptible(
             lambda: _stages(task, preset, root, p, overrides, user_overrides, first, pairs,
+                            population_size,
                             backend), root)
 
 
-def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, backend) -> dict:
+def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, population_size,
+            backend) -> dict:
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
                             flush=True)
@@ -198,7 +202,8 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, back
               "evaluate": f"3/5 evaluate the finished runs on {', '.join(conditions)}"}
     result = sweep.run_grid(run_list, root, backend, header={**header, "r_sac": {task: r_sac}},
                             on_phase=lambda phase, text: (stage(titles[phase]),
-                                                          print(f"  {text}", file=sys.stderr)))
+                                                          print(f"  {text}", file=sys.stderr)),
+                            population_size=population_size)
     failed = sweep.failed(result["runs"])
     run_dirs = [run.workdir for run in run_list if runs.is_finished(run.workdir)]
 
@@ -259,7 +264,8 @@ def main(argv, overrides: dict[str, str]):
     try:
         summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root,
                             methods=FLAGS.methods, seeds=FLAGS.seeds, parallel=FLAGS.parallel,
-                            config_overrides=overrides, backend=backend)
+                            config_overrides=overrides, backend=backend,
+                            population_size=backends.population_size(FLAGS))
     finally:
         if backend is not None:
             backend.close()

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import hashlib
 import json
 import os
 import shlex
@@ -149,15 +150,50 @@ def _say(phase: str, text: str) -> None:
     print(f"== {text}", file=sys.stderr, flush=True)
 
 
+def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | None
+                   ) -> list[tuple[pool.Job, list[str]]]:
+    """The training jobs and the runs each trains: one ``launchers.train`` per run, or (with a
+    ``population_size``) one ``launchers.population`` per group of compatible runs (its member
+    list in ROOT/populations/, its log ROOT/logs/population-<id>.log; a run that can join no
+    population, and a group of one, stay on train)."""
+    if population_size is None:
+        return [(pool.Job(run.name, run.train_argv(), run.log()), [run.name])
+                for run in run_list]
+    from launchers import population, train
+
+    keys = [population.population_key(train.run_config(r.workdir, r.task, r.method, r.seed,
+                                                         r.overrides)) for r in run_list]
+    out, grouped = [], set()
+    for group in population.groups(run_list, keys, population_size):
+        if len(group) == 1:
+            continue
+        names = [r.name for r in group]
+        ident = hashlib.sha1(",".join(names).encode()).hexdigest()[:10]
+        path = os.path.join(root, "populations", f"{ident}.json")
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        population.write_members(path, [
+            {"workdir": r.workdir, "task": r.task, "method": r.method, "seed": r.seed,
+             "overrides": dict(r.overrides)} for r in group])
+        log = os.path.join(root, "logs", f"population-{ident}.log")
+        job = pool.Job(f"population[{','.join(names)}]",
+                       pool.launcher_argv("population", members=path), log)
+        out.append((job, names))
+        grouped.update(names)
+    out += [(pool.Job(run.name, run.train_argv(), run.log()), [run.name])
+            for run in run_list if run.name not in grouped]
+    return out
+
+
 def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | None = None,
-             on_phase=_say) -> dict:
+             on_phase=_say, population_size: int | None = None) -> dict:
     """Trains (then evaluates) every run on ``backend``; returns sweep.json's content.
 
     Finished runs are skipped, the others (re)started with ``train --resume``; evaluations of
     finished runs whose ``eval/<condition>.json`` is missing are run (``launchers.evaluate``).
     ``ROOT/sweep.json`` is written at the start, between the phases and at the end;
     ``on_phase(phase, text)`` announces each phase (``train``, ``evaluate``). The caller holds
-    the root (``holding``)."""
+    the root (``holding``). ``population_size``: train compatible runs as populations of at
+    most that many members (``launchers.population``) instead of one process per run."""
     os.makedirs(os.path.join(root, "logs"), exist_ok=True)
     t0 = time.perf_counter()
     header = {"format": SWEEP_FORMAT, "root": os.path.abspath(root), "backend": backend.name,
@@ -165,15 +201,20 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
     states: dict[str, dict] = {}
     try:
         # 1. training: finished runs are skipped, the others (re)started with --resume.
-        jobs, kinds = [], {}
+        jobs, kinds, members = [], {}, {}
+        to_train = []
         for run in run_list:
             if runs.is_finished(run.workdir):
                 states[run.name] = {"status": "skipped", "log": run.log()}
                 continue
             kinds[run.name] = ("resumed" if os.path.exists(runs.latest_checkpoint(run.workdir))
                                else "trained")
-            states[run.name] = {"status": "running", "log": run.log()}
-            jobs.append(pool.Job(run.name, run.train_argv(), run.log()))
+            to_train.append(run)
+        for job, names in _training_jobs(to_train, root, population_size):
+            members[job.name] = names
+            for name in names:
+                states[name] = {"status": "running", "log": job.log}
+            jobs.append(job)
         _write_sweep_json(root, {**header, "state": "training"}, run_list, states)
         on_phase("train", f"{len(run_list)} runs in {root}: {len(run_list) - len(jobs)} already "
                  f"finished, {len(jobs)} to train on {backend.describe()}")
@@ -181,8 +222,10 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
             backend.run(jobs)
         by_name = {run.name: run for run in run_list}
         for job in jobs:
-            ok = job.returncode == 0 and runs.is_finished(by_name[job.name].workdir)
-            states[job.name].update(status=kinds[job.name] if ok else "FAILED",
+            for name in members[job.name]:
+                ok = runs.is_finished(by_name[name].workdir)  # (a member may fail alone)
+                ok = ok and (job.returncode == 0 or len(members[job.name]) > 1)
+                states[name].update(status=kinds[name] if ok else "FAILED",
                                     returncode=job.returncode, seconds=job.seconds)
 
         # 2. evaluations of finished runs that lack them.
@@ -336,8 +379,10 @@ def main(argv, overrides: dict[str, str]):
     backend = backends.from_flags(FLAGS)
     try:
         with holding(root):
-            result = run_interruptible(lambda: run_grid(run_list, root, backend, header=header),
-                                       FLAGS.root)
+            size = backends.population_size(FLAGS)
+            result = run_interruptible(
+                lambda: run_grid(run_list, root, backend, header=header, population_size=size),
+                FLAGS.root)
     finally:
         backend.close()
     print(summary_table(result["runs"]))
