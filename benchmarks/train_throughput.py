@@ -79,6 +79,38 @@ class Ours:
         self.loop.run(steps)
 
 
+class OursPopulation:
+    """``size`` SMERL members (Ours' config, seeds 0..size-1, each with its own environment)
+    trained as one agents.Population: one batched policy forward and one batched update per
+    population step. ``run(steps)`` takes ``steps`` agent-steps (steps // size population
+    steps), so rates are per agent-step, comparable with one agent's."""
+
+    def __init__(self, task: str, bf16: bool, size: int, device: str = "auto"):
+        from agents.population import Population
+
+        self.size = size
+        self.episode_steps = configs.EPISODE_STEPS[task]
+        cfg = agents.method_config(
+            "smerl", r_sac=1e6, bf16=bf16, learning_starts=LEARNING_STARTS, num_threads=1,
+            max_episode_steps=self.episode_steps, buffer_episodes=200, device=device)
+        members, self.loops = [], []
+        for seed in range(size):
+            env = tasks.load(task, seed=seed)
+            members.append(agents.DiversityAgent(env.observation_spec(), env.action_spec(), cfg,
+                                                 seed=seed))
+            self.loops.append(EnvironmentLoop(env, members[-1]))
+        self.population = Population(members)
+
+    def warm_up(self) -> None:
+        for _ in range(LEARNING_STARTS + self.episode_steps + 100):
+            self.population.step(self.loops)
+        assert all(m.num_updates > 0 for m in self.population.members)
+
+    def run(self, steps: int) -> None:
+        for _ in range(max(steps // self.size, 1)):
+            self.population.step(self.loops)
+
+
 class SB3:
     """Stable-Baselines3 SAC on the same task through tasks.gym (shimmy)."""
 
@@ -108,7 +140,18 @@ def make_trainer(name: str, task: str, device: str = "auto"):
         return Ours(task, bf16=True, device=device)
     if name == "sb3-sac":
         return SB3(task, device=device)
+    if name.startswith("ours-pop"):  # ours-pop<N>-fp32 / ours-pop<N>-bf16
+        size, precision = name[len("ours-pop"):].split("-")
+        return OursPopulation(task, bf16=precision == "bf16", size=int(size), device=device)
     raise ValueError(name)
+
+
+def burst_steps(name: str, burst: int) -> int:
+    """Agent-steps a trainer's ``run(burst)`` takes (a population: whole population steps)."""
+    if name.startswith("ours-pop"):
+        size = int(name[len("ours-pop"):].split("-")[0])
+        return max(burst // size, 1) * size
+    return burst
 
 
 def timed(fn, *args) -> tuple[float, float]:
@@ -121,6 +164,7 @@ def timed(fn, *args) -> tuple[float, float]:
 def section_train(args) -> dict:
     torch.set_num_threads(1)
     names = ["ours-fp32", "ours-bf16", "sb3-sac"]
+    names += [f"ours-pop{n}-{p}" for n in args.pop_sizes for p in ("fp32", "bf16")]
     trainers = {}
     for name in names:
         trainers[name] = make_trainer(name, args.task, args.device)
@@ -129,12 +173,14 @@ def section_train(args) -> dict:
     cpu = {n: [] for n in names}
     for _ in range(args.rounds):
         for name in names:
+            steps = burst_steps(name, args.burst)
             w, c = timed(trainers[name].run, args.burst)
-            wall[name].append(args.burst / w)
-            cpu[name].append(args.burst / c)
+            wall[name].append(steps / w)
+            cpu[name].append(steps / c)
     print(f"\n[train] {args.task}, 2x256, batch 256, 1 update/step, 1 thread; "
           f"{args.rounds} interleaved rounds of {args.burst} steps (median)")
-    print(f"{'config':<10} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
+    print("(a population's figures are agent-steps: its members' env steps together)")
+    print(f"{'config':<17} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
           f"{'x SB3 CPU':>10} {'1M steps, h':>12}")
     out = {}
     for name in names:
@@ -143,7 +189,7 @@ def section_train(args) -> dict:
         out[name] = dict(wall=statistics.median(wall[name]), cpu=statistics.median(cpu[name]),
                          ratio_wall=rw, ratio_cpu=rc)
         out[name]["hours_per_million_steps"] = 1e6 / out[name]["wall"] / 3600
-        print(f"{name:<10} {out[name]['wall']:>13.1f} {out[name]['cpu']:>12.1f} {rw:>11.2f} "
+        print(f"{name:<17} {out[name]['wall']:>13.1f} {out[name]['cpu']:>12.1f} {rw:>11.2f} "
               f"{rc:>10.2f} {out[name]['hours_per_million_steps']:>12.1f}")
     return out
 
@@ -281,6 +327,9 @@ def main() -> None:
     parser.add_argument("--device", default="auto",
                         help="auto (CUDA when present, ours and SB3 alike), cpu or cuda")
     parser.add_argument("--burst", type=int, default=250)
+    parser.add_argument("--pop-sizes", default="1,3,5,15",
+                        help="train section: populations of these sizes (ours-pop<N>-fp32 and "
+                        "-bf16); '' for none")
     parser.add_argument("--rounds", type=int, default=6)
     parser.add_argument("--seconds", type=float, default=40.0)
     parser.add_argument("--eval-levels", type=int, default=0, help="0: the whole grid")
@@ -291,6 +340,7 @@ def main() -> None:
     parser.add_argument("--json", default="", help="also write the figures to this file")
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    args.pop_sizes = [int(n) for n in args.pop_sizes.split(",") if n]
     if args.worker:
         worker_main(args)
         return
