@@ -150,12 +150,12 @@ def _say(phase: str, text: str) -> None:
     print(f"== {text}", file=sys.stderr, flush=True)
 
 
-def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | None
-                   ) -> list[tuple[pool.Job, list[str]]]:
+def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | None, *,
+                   write: bool = True) -> list[tuple[pool.Job, list[str]]]:
     """The training jobs and the runs each trains: one ``launchers.train`` per run, or (with a
     ``population_size``) one ``launchers.population`` per group of compatible runs (its member
     list in ROOT/populations/, its log ROOT/logs/population-<id>.log; a run that can join no
-    population, and a group of one, stay on train)."""
+    population, and a group of one, stay on train). ``write=False`` writes no member list."""
     if population_size is None:
         return [(pool.Job(run.name, run.train_argv(), run.log()), [run.name])
                 for run in run_list]
@@ -170,10 +170,11 @@ def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | N
         names = [r.name for r in group]
         ident = hashlib.sha1(",".join(names).encode()).hexdigest()[:10]
         path = os.path.join(root, "populations", f"{ident}.json")
-        os.makedirs(os.path.dirname(path), exist_ok=True)
-        population.write_members(path, [
-            {"workdir": r.workdir, "task": r.task, "method": r.method, "seed": r.seed,
-             "overrides": dict(r.overrides)} for r in group])
+        if write:
+            os.makedirs(os.path.dirname(path), exist_ok=True)
+            population.write_members(path, [
+                {"workdir": r.workdir, "task": r.task, "method": r.method, "seed": r.seed,
+                 "overrides": dict(r.overrides)} for r in group])
         log = os.path.join(root, "logs", f"population-{ident}.log")
         job = pool.Job(f"population[{','.join(names)}]",
                        pool.launcher_argv("population", members=path), log)
@@ -369,10 +370,19 @@ def main(argv, overrides: dict[str, str]):
     del argv  # (positional arguments are refused by common.main_with_errors)
     run_list, header = plan_from_flags(FLAGS, overrides)
     if FLAGS.dry_run:
-        for run in run_list:
-            print(f"{run.name}\n  {shlex.join(run.train_argv())}")
-            for p in run.evaluate:
-                print(f"  {shlex.join(run.eval_argv(p))}")
+        size = backends.population_size(FLAGS)
+        if size is None:
+            for run in run_list:
+                print(f"{run.name}\n  {shlex.join(run.train_argv())}")
+                for p in run.evaluate:
+                    print(f"  {shlex.join(run.eval_argv(p))}")
+        else:  # the training jobs (finished runs are skipped), then the evaluations
+            todo = [r for r in run_list if not runs.is_finished(r.workdir)]
+            for job, _ in _training_jobs(todo, os.path.abspath(FLAGS.root), size, write=False):
+                print(f"{job.name}\n  {shlex.join(job.argv)}")
+            for run in run_list:
+                for p in run.evaluate:
+                    print(f"{run.name}: {shlex.join(run.eval_argv(p))}")
         print(f"{len(run_list)} runs")
         return
     root = os.path.abspath(FLAGS.root)
