@@ -12,6 +12,17 @@ the reported return. Also measures every latent on the unperturbed task (for the
 sub-optimality figure). Writes ``DIR/eval/<condition>.json`` (atomically); levels are spread over
 every core. Defaults come from the run's ``config.eval``; the level grids are the task's
 (``tasks.levels``, its spec's).
+
+Budgeted selection (opt-in; docs/protocol.md, "Budgeted selection"):
+
+    python -m launchers.evaluate --workdir=DIR --perturbation=wall --selection=halving --budget=10
+
+spends at most ``--budget`` selection episodes in all (default K × n_select, the default
+protocol's), chosen by ``--selection`` (``exhaustive``, ``halving``, ``ucb``), then reports
+``n_report`` fresh episodes of the selected latent as usual. It writes
+``DIR/eval/budget/<condition>.<selection>-<budget>.json`` (outside ``eval/*.json``, which the
+report reads as conditions), with the strategy, the budget, the episodes spent on each latent and
+the selected latent per level; without ``--selection`` nothing changes.
 """
 
 from __future__ import annotations
@@ -32,6 +43,25 @@ FLAGS = flags.FLAGS
 
 def eval_path(workdir: str, condition: str) -> str:
     return os.path.join(workdir, "eval", f"{condition}.json")
+
+
+def budget_eval_path(workdir: str, condition: str, selection: str, budget: int) -> str:
+    return os.path.join(workdir, "eval", "budget", f"{condition}.{selection}-{int(budget)}.json")
+
+
+def check_selection(selection, budget, num_latents: int | None = None) -> None:
+    """Refuses, in one line naming what is valid, ``--budget`` without ``--selection``, an
+    unknown strategy and (given the run's K) a budget the strategy cannot spend."""
+    if selection is None:
+        if budget is not None:
+            raise common.UserError("--budget needs --selection (valid: "
+                                   + ", ".join(evaluation.SELECTION_STRATEGIES) + ")")
+        return
+    try:
+        evaluation.check_budget(selection, 1 if budget is None else budget,
+                                1 if num_latents is None else num_latents)
+    except ValueError as e:
+        raise common.UserError(f"--selection={selection} --budget={budget}: {e}") from None
 
 
 def resolve(config, name: str) -> str:
@@ -61,15 +91,27 @@ def check_counts(n_select, n_report, workers) -> None:
 
 
 def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, workers=None,
-             force: bool = False, progress: bool = True) -> dict:
+             force: bool = False, progress: bool = True, selection: str | None = None,
+             budget: int | None = None) -> dict:
     """Evaluates the finished run in ``workdir`` on one evaluation condition (or the alias
     ``force``) and writes ``eval/<condition>.json``; an existing file is returned unless
-    ``force``."""
+    ``force``. With ``selection`` (and ``budget``, default K × n_select), the budgeted
+    selection phase instead, written to ``eval/budget/<condition>.<selection>-<budget>.json``."""
     config = runs.load_run_config(workdir)
     runs.read_final(workdir)  # refuses unfinished runs
     condition = resolve(config, condition)
     perturbation, cond_options = configs.eval_conditions(config.task)[condition]
-    path = eval_path(workdir, condition)
+    check_selection(selection, budget)
+    agent = None
+    if selection is None:
+        path = eval_path(workdir, condition)
+    else:  # the budget's default and its check need the run's K
+        agent = runs.load_policy(workdir)
+        k = int(agent.num_latents)
+        n = int(config.eval.n_select if n_select is None else n_select)
+        budget = k * n if budget is None else int(budget)
+        check_selection(selection, budget, k)
+        path = budget_eval_path(workdir, condition, selection, budget)
     if os.path.exists(path) and not force:
         out = common.read_json(path, f"the {condition} evaluation",
                                "evaluate again with --force (it replaces the file)")
@@ -90,8 +132,10 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     make_env = runs.eval_env_factory(config, perturbation, **cond_options)
     make_policy = functools.partial(runs.load_policy, workdir)
     # Loaded here first: an unreadable policy.pt is one clear error, not one per worker process.
-    agent = runs.load_policy(workdir)
+    agent = agent or runs.load_policy(workdir)
     label = f"{config.task}/{config.method}/s{config.seed} {condition}"
+    if selection is not None:
+        label += f" ({selection}, budget {budget})"
     t0 = time.perf_counter()
 
     def report(done, total, result):
@@ -103,7 +147,8 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
 
     out = evaluation.evaluate_perturbation(
         make_env, levels, make_policy=make_policy, n_select=n_select, n_report=n_report,
-        seed=int(config.eval.seed), workers=workers, progress=report)
+        seed=int(config.eval.seed), workers=workers, progress=report,
+        **({} if selection is None else {"selection": selection, "budget": budget}))
     # Every latent on the unperturbed task: sub-optimality of the selected latents (Figure 8).
     base = evaluation.evaluate_level(runs.eval_env_factory(config, None), agent, 0.0,
                                      evaluation.UNPERTURBED_LEVEL,
@@ -116,6 +161,8 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
         "unperturbed_select_means": base["select_means"],
         "unperturbed_select_returns": base["select_returns"],
     })
+    if selection is not None:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
     common.atomic_write_json(path, out)
     if progress:
         print(f"[eval {label}] wrote {path} ({out['env_steps']} env steps, "
@@ -134,6 +181,11 @@ def define_flags() -> None:
     flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
     flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
     flags.DEFINE_bool("force", False, "re-evaluate even if eval/<condition>.json exists")
+    flags.DEFINE_enum("selection", None, list(evaluation.SELECTION_STRATEGIES),
+                      "budgeted selection strategy (default: none, the default protocol); "
+                      "writes eval/budget/<condition>.<selection>-<budget>.json")
+    flags.DEFINE_integer("budget", None, "selection episodes in all, with --selection "
+                         "(default: K × n_select)")
 
 
 def main(argv):
@@ -143,9 +195,11 @@ def main(argv):
     config = runs.load_run_config(FLAGS.workdir)
     check_counts(*(1 if v is None else v for v in (FLAGS.n_select, FLAGS.n_report)),
                  0 if FLAGS.workers is None else FLAGS.workers)
+    check_selection(FLAGS.selection, FLAGS.budget)
     for p in selected_conditions(config, FLAGS.perturbation):
         evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
-                 workers=FLAGS.workers, force=FLAGS.force)
+                 workers=FLAGS.workers, force=FLAGS.force, selection=FLAGS.selection,
+                 budget=FLAGS.budget)
 
 
 if __name__ == "__main__":

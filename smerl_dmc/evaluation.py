@@ -18,11 +18,18 @@ dm_env environment and a *policy* with ``act(observations[N, D], latents[N], det
 
 Episode return = sum of task rewards from the first step to LAST. The official rollout adds one
 post-termination step's reward; that quirk is not copied.
+
+Budgeted selection (opt-in, ``selection=`` and ``budget=``; docs/protocol.md, "Budgeted
+selection"): the selection phase spends at most ``budget`` episodes in all, chosen by a strategy
+(``exhaustive``, ``halving``, ``ucb``; ``select_with_budget``). The e-th selection episode of
+latent z has the same seed whichever strategy asks for it, so ``exhaustive`` at
+``budget = K × n_select`` is the default protocol, episode for episode.
 """
 
 from __future__ import annotations
 
 import concurrent.futures as futures
+import math
 import multiprocessing
 import os
 import time
@@ -39,6 +46,9 @@ REPORT_PHASE = 1
 TRAIN_PHASE = 2             # the end-of-training per-latent returns (launchers.train)
 R_SAC_PHASE = 3             # the end-of-training stochastic episodes (R_SAC's measurement)
 UNPERTURBED_LEVEL = 999_999  # level index of the unperturbed-task measurement
+
+SELECTION_STRATEGIES = ("exhaustive", "halving", "ucb")
+UCB_C = math.sqrt(2.0)      # UCB1's exploration constant (Auer et al. 2002: sqrt(2 ln t / n))
 
 
 def episode_seed(base_seed: int, level_index: int, phase: int, latent: int, episode: int) -> int:
@@ -96,6 +106,121 @@ class EnvCache:
 
     def release(self, level: float, envs: Sequence) -> None:
         self._free.setdefault(float(level), []).extend(envs)
+
+
+def check_budget(strategy: str, budget: int, num_latents: int) -> None:
+    """Refuses (ValueError, one line naming what is valid) an unknown strategy or a budget the
+    strategy cannot spend: below 1 episode, or ``exhaustive`` with fewer than one per latent."""
+    if strategy not in SELECTION_STRATEGIES:
+        raise ValueError(f"unknown selection strategy {strategy!r}; valid: "
+                         + ", ".join(SELECTION_STRATEGIES))
+    if isinstance(budget, bool) or int(budget) != budget or budget < 1:
+        raise ValueError(f"selection budget {budget!r} is out of range; valid: an integer >= 1 "
+                         "(episodes in all)")
+    if strategy == "exhaustive" and budget < num_latents:
+        raise ValueError(f"exhaustive selection needs at least one episode per latent: budget "
+                         f"{budget} < K = {num_latents}; valid: budget >= {num_latents}")
+
+
+def _best(latents: Sequence[int], returns: dict) -> int:
+    """The tried latent with the highest mean (ties: the first in ``latents``)."""
+    tried = [z for z in latents if returns[z]]
+    return tried[int(np.argmax([np.mean(returns[z]) for z in tried]))]
+
+
+def select_with_budget(strategy: str, budget: int, latents: Sequence[int],
+                       run: Callable[[list[tuple[int, int]]], Sequence[float]], *,
+                       ucb_c: float = UCB_C) -> dict:
+    """Chooses a latent spending at most ``budget`` selection episodes.
+
+    ``run(pairs)`` rolls out one episode per ``(latent, episode index)`` pair and returns their
+    returns; latent z's episodes are always asked for in order (index 0, 1, 2, ...), so the
+    index, hence the seed, of an episode does not depend on the strategy. Strategies
+    (docs/protocol.md, "Budgeted selection"):
+
+    - ``exhaustive``: every latent ``budget // K`` episodes, in one call (the default
+      protocol's layout); the highest mean is selected.
+    - ``halving`` (successive halving, Karnin et al. 2013; Jamieson & Talwalkar 2016): rounds
+      over the surviving latents S, ``ceil(log2 K)`` of them planned; each round gives every
+      survivor ``max(1, left // (|S| × rounds left))`` more episodes (``left``: the budget not
+      yet spent), then keeps the ``ceil(|S| / 2)`` with the highest means over all their
+      episodes. A round that cannot give every survivor one episode is not started. The
+      survivor with the highest mean is selected.
+    - ``ucb`` (UCB1, Auer et al. 2002): every latent once, then, until the budget is spent, the
+      latent with the highest ``m̃_z + ucb_c × sqrt(ln t / n_z)``: ``t`` episodes spent so far,
+      ``n_z`` latent z's, ``m̃_z`` its mean return min-max normalised by the range of every
+      selection return observed so far at this level (0 for all when the range is 0); the
+      latent with the highest (raw) mean is selected.
+
+    A budget below K (``halving``, ``ucb``) tries the first ``budget`` latents once each and
+    selects the best of them; with one latent, ``halving`` and ``ucb`` select it and spend
+    nothing. Ties go to the first latent in ``latents`` order. Returns the selected latent, the
+    episodes spent per latent, their returns and means (None: never tried) and the order in
+    which the ``[latent, episode]`` pairs were spent.
+    """
+    latents = [int(z) for z in latents]
+    if not latents:
+        raise ValueError("no latents to select from")
+    check_budget(strategy, budget, len(latents))
+    budget = int(budget)
+    returns: dict[int, list[float]] = {z: [] for z in latents}
+    order: list[list[int]] = []
+
+    def spend(zs: Sequence[int], n: int) -> None:
+        pairs = [(z, len(returns[z]) + i) for z in zs for i in range(n)]
+        if len(order) + len(pairs) > budget:  # the strategies below never ask for this
+            raise AssertionError(f"selection would spend {len(order) + len(pairs)} > {budget}")
+        values = np.asarray(run(pairs), dtype=np.float64)
+        if values.shape != (len(pairs),):
+            raise ValueError(f"run() returned {values.shape} returns for {len(pairs)} episodes")
+        for (z, _), value in zip(pairs, values, strict=True):
+            returns[z].append(float(value))
+        order.extend([z, e] for z, e in pairs)
+
+    k = len(latents)
+    if strategy == "exhaustive":
+        spend(latents, budget // k)
+        selected = _best(latents, returns)
+    elif k == 1:
+        selected = latents[0]
+    elif budget < k:
+        spend(latents[:budget], 1)
+        selected = _best(latents, returns)
+    elif strategy == "halving":
+        survivors = list(latents)
+        rounds_left = math.ceil(math.log2(k))
+        while len(survivors) > 1:
+            left = budget - len(order)
+            n = max(1, left // (len(survivors) * max(rounds_left, 1)))
+            if n * len(survivors) > left:
+                break
+            spend(survivors, n)
+            rounds_left -= 1
+            ranked = sorted(survivors, key=lambda z: -float(np.mean(returns[z])))  # stable
+            keep = set(ranked[:math.ceil(len(survivors) / 2)])
+            survivors = [z for z in survivors if z in keep]
+        selected = _best(survivors, returns)
+    else:  # ucb
+        spend(latents, 1)
+        while len(order) < budget:
+            observed = np.concatenate([returns[z] for z in latents])
+            lo, hi = float(observed.min()), float(observed.max())
+            means = np.array([np.mean(returns[z]) for z in latents])
+            scaled = (means - lo) / (hi - lo) if hi > lo else np.zeros(k)
+            counts = np.array([len(returns[z]) for z in latents], dtype=np.float64)
+            index = scaled + ucb_c * np.sqrt(math.log(len(order)) / counts)
+            spend([latents[int(np.argmax(index))]], 1)
+        selected = _best(latents, returns)
+    return {
+        "strategy": strategy,
+        "budget": budget,
+        "selected_latent": int(selected),
+        "episodes": [len(returns[z]) for z in latents],
+        "returns": [returns[z] for z in latents],
+        "means": [float(np.mean(returns[z])) if returns[z] else None for z in latents],
+        "order": order,
+        "spent": len(order),
+    }
 
 
 def rollout_batch(
@@ -201,6 +326,67 @@ def evaluate_level(
     }
 
 
+def evaluate_level_budgeted(
+    make_env: Callable[[float, int], dm_env.Environment],
+    policy: Any,
+    level: float,
+    level_index: int,
+    *,
+    selection: str,
+    budget: int,
+    n_report: int = 5,
+    seed: int = 0,
+    latents: Sequence[int] | None = None,
+    cache: EnvCache | None = None,
+    max_batch: int = 8,
+    ucb_c: float = UCB_C,
+) -> dict:
+    """``evaluate_level`` with a budgeted selection phase (``select_with_budget``): at most
+    ``budget`` selection episodes in all, chosen by the strategy ``selection``; the e-th episode
+    of latent z has the seed ``episode_seed(seed, level_index, SELECT_PHASE, z, e)``, as in
+    ``evaluate_level``. Reporting is unchanged: ``n_report`` fresh episodes of the selected
+    latent. ``select_returns`` and ``select_seeds`` hold one list per latent (as long as its
+    ``select_episodes``), ``select_means`` None for a latent never tried, ``select_order`` the
+    ``[latent, episode]`` pairs in the order they were spent."""
+    cache = cache or EnvCache(make_env)
+    if n_report < 1:
+        raise ValueError(f"n_report must be >= 1, got {n_report}")
+    latent_ids = list(range(policy.num_latents)) if latents is None else [int(z) for z in latents]
+    steps = [0]
+
+    def run(pairs):
+        seeds = [episode_seed(seed, level_index, SELECT_PHASE, z, e) for z, e in pairs]
+        returns, lengths = run_episodes(cache, level, policy, [z for z, _ in pairs], seeds,
+                                        max_batch)
+        steps[0] += int(lengths.sum())
+        return returns
+
+    chosen = select_with_budget(selection, budget, latent_ids, run, ucb_c=ucb_c)
+    selected = chosen["selected_latent"]
+    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
+                 for e in range(n_report)]
+    rep_returns, rep_lengths = run_episodes(cache, level, policy, [selected] * n_report,
+                                            rep_seeds, max_batch)
+    return {
+        "level": float(level),
+        "latents": latent_ids,
+        "selection": selection,
+        "budget": int(budget),
+        "select_episodes": chosen["episodes"],
+        "select_spent": chosen["spent"],
+        "select_returns": chosen["returns"],
+        "select_means": chosen["means"],
+        "select_seeds": [[episode_seed(seed, level_index, SELECT_PHASE, z, e) for e in range(n)]
+                         for z, n in zip(latent_ids, chosen["episodes"], strict=True)],
+        "select_order": chosen["order"],
+        "selected_latent": selected,
+        "report_returns": rep_returns.tolist(),
+        "report_seeds": rep_seeds,
+        "reported_return": float(rep_returns.mean()),
+        "env_steps": steps[0] + int(rep_lengths.sum()),
+    }
+
+
 _WORKER: dict[str, Any] = {}
 
 
@@ -213,9 +399,15 @@ def _worker_init(make_env, make_policy, num_threads: int) -> None:
     _WORKER["policy"] = make_policy()
 
 
+def _level(make_env, policy, level, level_index, cache, kwargs) -> dict:
+    """One level: the default protocol, or the budgeted one when ``kwargs`` name a selection."""
+    fn = evaluate_level_budgeted if "selection" in kwargs else evaluate_level
+    return fn(make_env, policy, level, level_index, cache=cache, **kwargs)
+
+
 def _evaluate_level_in_worker(level, level_index, kwargs):
-    return evaluate_level(_WORKER["make_env"], _WORKER["policy"], level, level_index,
-                          cache=_WORKER["cache"], **kwargs)
+    return _level(_WORKER["make_env"], _WORKER["policy"], level, level_index,
+                  _WORKER["cache"], kwargs)
 
 
 def evaluate_perturbation(
@@ -230,24 +422,35 @@ def evaluate_perturbation(
     workers: int | None = None,
     progress: Callable[[int, int, dict], None] | None = None,
     max_batch: int = 8,
+    selection: str | None = None,
+    budget: int | None = None,
+    ucb_c: float = UCB_C,
 ) -> dict:
     """The whole protocol over a level grid.
 
     Give either ``policy`` (evaluated in this process) or ``make_policy`` (a picklable factory; the
     levels are then spread over ``workers`` processes, default ``os.cpu_count()``).
     ``progress(done, total, level_result)`` is called as levels finish. ``max_batch``: the
-    most environments a lock-step batch runs (see ``evaluate_level``).
+    most environments a lock-step batch runs (see ``evaluate_level``). ``selection`` (a
+    strategy of ``SELECTION_STRATEGIES``) with ``budget``: the budgeted selection phase
+    (``evaluate_level_budgeted``; ``n_select`` is then unused); None, the default protocol,
+    whose output is unchanged by these arguments.
     """
     if (policy is None) == (make_policy is None):
         raise ValueError("give exactly one of policy= or make_policy=")
+    if (selection is None) != (budget is None):
+        raise ValueError("give selection= and budget= together (or neither)")
     levels = [float(x) for x in levels]
     kwargs = dict(n_select=n_select, n_report=n_report, seed=seed, max_batch=max_batch)
+    if selection is not None:
+        kwargs = dict(selection=selection, budget=budget, n_report=n_report, seed=seed,
+                      max_batch=max_batch, ucb_c=ucb_c)
     start = time.perf_counter()
     results: list[dict | None] = [None] * len(levels)
     if policy is not None:
         cache = EnvCache(make_env)
         for i, level in enumerate(levels):
-            results[i] = evaluate_level(make_env, policy, level, i, cache=cache, **kwargs)
+            results[i] = _level(make_env, policy, level, i, cache, kwargs)
             if progress:
                 progress(i + 1, len(levels), results[i])
     else:
@@ -265,7 +468,7 @@ def evaluate_perturbation(
                     progress(done, len(levels), results[i])
     seconds = time.perf_counter() - start
     env_steps = int(sum(r["env_steps"] for r in results))
-    return {
+    out = {
         "levels": levels,
         "n_select": n_select,
         "n_report": n_report,
@@ -278,3 +481,10 @@ def evaluate_perturbation(
         "seconds": seconds,
         "env_steps_per_second": env_steps / max(seconds, 1e-9),
     }
+    if selection is not None:
+        del out["n_select"]
+        out.update({"selection": selection, "budget": int(budget),
+                    "select_episodes": [r["select_episodes"] for r in results]})
+        if selection == "ucb":
+            out["ucb_c"] = float(ucb_c)
+    return out

@@ -1,0 +1,197 @@
+"""Budgeted few-shot selection: the strategies' budget, their choices and the opt-in files."""
+
+import itertools
+import json
+import os
+import shutil
+
+import numpy as np
+import pytest
+
+from smerl_dmc import evaluation
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+COMMITTED = os.path.join(ROOT, "results", "nav2d_paper", "smerl-s0")
+TIMING = ("seconds", "env_steps_per_second")
+
+
+def noisy_run(means, noise, seed=0):
+    """A fake evaluation: episode e of latent z returns means[z] + noise × N(0, 1), a fixed
+    draw per (z, e), whoever asks for it; records the pairs asked for."""
+    asked = []
+
+    def run(pairs):
+        asked.extend(pairs)
+        return [means[z] + noise * np.random.default_rng([seed, z, e]).normal()
+                for z, e in pairs]
+
+    return run, asked
+
+
+@pytest.mark.parametrize("strategy", evaluation.SELECTION_STRATEGIES)
+def test_strategies_never_exceed_the_budget_and_ask_each_latents_episodes_in_order(strategy):
+    for k, budget in itertools.product((1, 2, 3, 5, 8), range(1, 31)):
+        if strategy == "exhaustive" and budget < k:
+            continue
+        run, asked = noisy_run(np.linspace(0, 1, k), noise=0.5, seed=budget)
+        out = evaluation.select_with_budget(strategy, budget, range(k), run)
+        assert out["spent"] == len(asked) == sum(out["episodes"]) <= budget
+        for z in range(k):  # episode indices 0, 1, 2, ... of every latent, none twice
+            assert [e for y, e in asked if y == z] == list(range(out["episodes"][z]))
+        assert out["episodes"][out["selected_latent"]] > 0 or k == 1
+        if strategy == "exhaustive":
+            assert out["episodes"] == [budget // k] * k
+
+
+def test_the_budget_is_spent_as_documented_for_five_latents():
+    counts = {}
+    for strategy, budget in itertools.product(evaluation.SELECTION_STRATEGIES, (5, 10, 15, 25)):
+        run, _ = noisy_run([0.0, 1.0, 2.0, 3.0, 4.0], noise=0.0)
+        counts[strategy, budget] = evaluation.select_with_budget(strategy, budget, range(5), run)
+    assert counts["halving", 5]["episodes"] == [1] * 5           # one round, budget spent
+    assert counts["halving", 10]["episodes"] == [1, 1, 2, 3, 3]  # 5 + 3 + 2
+    assert counts["halving", 25]["episodes"] == [1, 1, 4, 9, 9]  # 5 + 9 + 10, one left
+    assert counts["halving", 25]["spent"] == 24
+    assert all(counts["ucb", b]["spent"] == b for b in (5, 10, 15, 25))
+    assert counts["exhaustive", 15]["episodes"] == [3] * 5
+    assert {c["selected_latent"] for c in counts.values()} == {4}
+
+
+@pytest.mark.parametrize("strategy", ("halving", "ucb"))
+def test_halving_and_ucb_pick_the_clearly_best_latent(strategy):
+    means = [0.0, 0.3, 2.0, 0.5, 0.1]  # latent 2 is best by 1.5, noise 0.3 per episode
+    for seed in range(20):
+        run, _ = noisy_run(means, noise=0.3, seed=seed)
+        out = evaluation.select_with_budget(strategy, 15, range(5), run)
+        assert out["selected_latent"] == 2
+    if strategy == "ucb":  # most of the budget goes to the best latent
+        assert out["episodes"][2] == max(out["episodes"])
+
+
+def test_ucb_normalises_by_the_observed_range_so_the_scale_of_returns_does_not_matter():
+    means = np.array([0.0, 0.3, 2.0, 0.5, 0.1])
+    small = evaluation.select_with_budget("ucb", 15, range(5), noisy_run(means, 0.3)[0])
+    run, _ = noisy_run(1000.0 * means - 5000.0, 300.0)
+    large = evaluation.select_with_budget("ucb", 15, range(5), run)
+    assert small["order"] == large["order"]
+
+
+def test_a_budget_below_k_tries_the_first_latents_once():
+    run, asked = noisy_run([0.0, 5.0, 1.0, 9.0], noise=0.0)
+    for strategy in ("halving", "ucb"):
+        asked.clear()
+        out = evaluation.select_with_budget(strategy, 3, range(4), run)
+        assert asked == [(0, 0), (1, 0), (2, 0)] and out["selected_latent"] == 1
+        assert out["means"][3] is None
+
+
+def test_bad_budgets_and_strategies_are_refused():
+    run, _ = noisy_run([0.0] * 5, noise=0.0)
+    for strategy in evaluation.SELECTION_STRATEGIES:
+        for bad in (0, -3, 2.5):
+            with pytest.raises(ValueError, match="budget .* is out of range"):
+                evaluation.select_with_budget(strategy, bad, range(5), run)
+    with pytest.raises(ValueError, match="exhaustive selection needs at least one episode per "
+                                         "latent: budget 4 < K = 5"):
+        evaluation.select_with_budget("exhaustive", 4, range(5), run)
+    with pytest.raises(ValueError, match="unknown selection strategy 'greedy'; valid: "
+                                         "exhaustive, halving, ucb"):
+        evaluation.check_budget("greedy", 10, 5)
+    from launchers import common, evaluate
+    with pytest.raises(common.UserError, match="--budget needs --selection"):
+        evaluate.check_selection(None, 10)
+    with pytest.raises(common.UserError, match="budget 4 < K = 5"):
+        evaluate.check_selection("exhaustive", 4, 5)
+
+
+class ScriptedEnv:
+    """3-step episodes: per-step reward (latent value + seed-dependent noise) / 3."""
+
+    values = {0.0: [1.0, 2.0, 0.5, 5.0, 4.9], 1.0: [1.0, 4.0, 0.5, 3.0, 3.9]}
+
+    def __init__(self, level, seed):
+        import dm_env
+        self._dm_env = dm_env
+        self.level, self._noise, self._t = level, np.random.default_rng(seed).normal(0, 0.3), 0
+
+    def reset(self):
+        self._t = 0
+        return self._dm_env.restart({"o": np.zeros(1)})
+
+    def step(self, action):
+        self._t += 1
+        r = (self.values[self.level][int(round(action[0]))] + self._noise) / 3
+        if self._t == 3:
+            return self._dm_env.termination(r, {"o": np.zeros(1)})
+        return self._dm_env.transition(r, {"o": np.zeros(1)})
+
+
+class EchoPolicy:
+    num_latents = 5
+
+    def flatten(self, obs):
+        return obs["o"]
+
+    def act(self, obs, latents, deterministic=True):
+        return latents[:, None].astype(float)
+
+
+def test_exhaustive_at_k_times_n_select_is_the_default_protocol_episode_for_episode():
+    levels = [0.0, 1.0]
+    default = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=EchoPolicy(),
+                                               n_select=5, n_report=4, seed=11)
+    budgeted = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=EchoPolicy(),
+                                                n_report=4, seed=11, selection="exhaustive",
+                                                budget=25)
+    assert budgeted["selection"] == "exhaustive" and budgeted["budget"] == 25
+    assert budgeted["select_episodes"] == [[5] * 5] * 2
+    for a, b in zip(default["per_level"], budgeted["per_level"], strict=True):
+        assert a["select_returns"] == b["select_returns"]
+        assert a["select_means"] == b["select_means"]
+        assert a["select_seeds"] == [s for seeds in b["select_seeds"] for s in seeds]
+        for key in ("selected_latent", "report_seeds", "report_returns", "reported_return",
+                    "env_steps"):
+            assert a[key] == b[key], key
+    # the other strategies draw the same episodes: latent z's e-th is the same everywhere
+    halving = evaluation.evaluate_perturbation(ScriptedEnv, levels, policy=EchoPolicy(),
+                                               n_report=4, seed=11, selection="halving",
+                                               budget=25)
+    for a, b in zip(default["per_level"], halving["per_level"], strict=True):
+        for z in range(5):
+            n = min(5, b["select_episodes"][z])
+            assert b["select_returns"][z][:n] == a["select_returns"][z][:n]
+        assert b["select_spent"] <= 25
+
+
+def copy_run(tmp_path):
+    wd = tmp_path / "smerl-s0"
+    for name in ("config.json", "final.json", "code.json", "checkpoints/policy.pt"):
+        os.makedirs(os.path.dirname(wd / name), exist_ok=True)
+        shutil.copy(os.path.join(COMMITTED, name), wd / name)
+    return str(wd)
+
+
+@pytest.mark.skipif(not os.path.exists(os.path.join(COMMITTED, "checkpoints", "policy.pt")),
+                    reason="the committed nav2d paper-budget run is not in this checkout")
+def test_default_json_is_unchanged_and_the_budgeted_one_goes_to_its_own_file(tmp_path):
+    from launchers import evaluate
+
+    def strip(d):
+        return {k: v for k, v in d.items() if k not in TIMING}
+
+    wd = copy_run(tmp_path)
+    out = evaluate.evaluate(wd, "barrier_minus", workers=1, progress=False)
+    with open(os.path.join(COMMITTED, "eval", "barrier_minus.json")) as f:
+        committed = json.load(f)
+    assert strip(out) == strip(committed)
+    with open(os.path.join(wd, "eval", "barrier_minus.json")) as f:
+        assert strip(json.load(f)) == strip(committed)
+    assert not os.path.exists(os.path.join(wd, "eval", "budget"))
+    budgeted = evaluate.evaluate(wd, "barrier_minus", workers=1, progress=False,
+                                 selection="halving", budget=10)
+    path = os.path.join(wd, "eval", "budget", "barrier_minus.halving-10.json")
+    assert os.path.exists(path)
+    assert sorted(os.listdir(os.path.join(wd, "eval"))) == ["barrier_minus.json", "budget"]
+    assert budgeted["selection"] == "halving" and budgeted["budget"] == 10
+    assert all(sum(c) <= 10 for c in budgeted["select_episodes"])
+    assert budgeted["unperturbed_select_means"] == committed["unperturbed_select_means"]
