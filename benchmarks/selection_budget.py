@@ -1,0 +1,329 @@
+"""Selection quality against budget: budgeted few-shot selection on committed runs.
+
+    python -m benchmarks.selection_budget --runs_root results/nav2d_paper \\
+        --out results/selection_budget --figure docs/img/selection_budget.png --workers 2
+
+For every run (``RUNS``), evaluation condition and level, every strategy of
+``smerl_dmc.evaluation.select_with_budget`` chooses a latent at every budget of ``BUDGETS``
+(selection episodes in all), and the chosen latent is scored. The grid (strategies, budgets,
+UCB's constant, oracle size, modes) is fixed here, before any result:
+
+- ``deterministic`` mode: the protocol's episodes (deterministic actions, the seeds of
+  ``evaluation.episode_seed``). The first K × n_select selection episodes and each latent's first
+  n_report report episodes are rolled out exactly as ``evaluate_level`` does (same calls, same
+  batches), so exhaustive at B = 25 is the committed ``eval/<condition>.json`` (checked: its
+  selected latents and reported returns); further episodes of a latent run in batches of 8.
+- ``stochastic`` mode: the same with the policy's sampling noise in every episode (selection
+  and report), its noise generator seeded per batch of 8 episodes of one latent from
+  ``episode_seed(seed, level, phase, latent, NOISE_OFFSET + first episode)``. Not the paper's
+  protocol: nav2d's start is deterministic, so its deterministic episodes hardly differ between
+  seeds, and this mode is the one where a trial is noisy.
+
+Each latent's episodes form one pool per level and mode that every strategy and budget reads,
+so the e-th episode of latent z is the same episode whichever strategy asks for it. Scores of
+a choice z at a level: the *reported return* (the mean of z's first n_report = 5 report-phase
+episodes, what ``launchers.evaluate`` reports) and the *regret* ``max_z' v(z') − v(z)``, with
+``v`` the mean of ``ORACLE_EPISODES`` = 20 report-phase episodes of each latent (an oracle over
+per-latent means of fresh episodes; the first 5 are the reported ones).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as futures
+import json
+import math
+import multiprocessing
+import os
+import sys
+import time
+
+import numpy as np
+
+RUNS = ("smerl-s0", "smerl-s1", "smerl-s2", "sac_diayn-s0", "sac_diayn-s1", "sac_diayn-s2")
+CONDITIONS = ("barrier_plus", "barrier_minus", "wall", "wall_offset", "wall_u")
+STRATEGIES = ("exhaustive", "halving", "ucb")
+BUDGETS = (5, 10, 15, 25)
+UCB_C = math.sqrt(2.0)
+MODES = ("deterministic", "stochastic")
+N_SELECT = 5          # the default protocol's selection episodes per latent (B = 25 = K × 5)
+N_REPORT = 5          # reported episodes of the selected latent
+ORACLE_EPISODES = 20  # report-phase episodes per latent behind the regret's oracle
+CHUNK = 8             # episodes of one latent per batch beyond the default protocol's
+NOISE_OFFSET = 1_000_000
+TOL = 1e-3            # returns closer than this count as equal (optimal, win, loss)
+METHOD_NAMES = {"smerl": "SMERL", "sac_diayn": "SAC+DIAYN"}
+
+
+class Pool:
+    """Selection and report episodes of every latent at one level in one mode, rolled out on
+    demand and kept, so that every strategy and budget reads the same episodes."""
+
+    def __init__(self, cache, policy, level, level_index, seed, latents, deterministic):
+        from smerl_dmc import evaluation as ev
+
+        self.ev, self.cache, self.policy = ev, cache, policy
+        self.level, self.level_index, self.seed = level, level_index, seed
+        self.deterministic = deterministic
+        self.episodes = {ev.SELECT_PHASE: {z: [] for z in latents},
+                         ev.REPORT_PHASE: {z: [] for z in latents}}
+        self.env_steps = 0
+        if deterministic:  # the default protocol's calls, batch for batch
+            pairs = [(z, e) for z in latents for e in range(N_SELECT)]
+            self._roll(ev.SELECT_PHASE, pairs)
+            for z in latents:
+                self._roll(ev.REPORT_PHASE, [(z, e) for e in range(N_REPORT)])
+
+    def _roll(self, phase, pairs):
+        ev = self.ev
+        if not self.deterministic:
+            z0, e0 = pairs[0]
+            self.policy._eval_gen.manual_seed(ev.episode_seed(
+                self.seed, self.level_index, phase, z0, NOISE_OFFSET + e0))
+        seeds = [ev.episode_seed(self.seed, self.level_index, phase, z, e) for z, e in pairs]
+        returns, lengths = ev.run_episodes(self.cache, self.level, self.policy,
+                                           [z for z, _ in pairs], seeds, CHUNK,
+                                           deterministic=self.deterministic)
+        self.env_steps += int(lengths.sum())
+        for (z, e), r in zip(pairs, returns, strict=True):
+            assert len(self.episodes[phase][z]) == e
+            self.episodes[phase][z].append(float(r))
+
+    def get(self, phase, z, e):
+        have = self.episodes[phase][z]
+        while len(have) <= e:
+            self._roll(phase, [(z, len(have) + i) for i in range(CHUNK)])
+        return have[e]
+
+    def select_run(self, pairs):
+        return [self.get(self.ev.SELECT_PHASE, z, e) for z, e in pairs]
+
+    def report(self, z, n):
+        return [self.get(self.ev.REPORT_PHASE, z, e) for e in range(n)]
+
+
+def evaluate_job(runs_root: str, run: str, condition: str) -> dict:
+    """Every mode, strategy and budget at every level of one (run, condition)."""
+    import torch
+
+    import tasks
+    from launchers import configs, runs
+    from smerl_dmc import evaluation as ev
+
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    workdir = os.path.join(runs_root, run)
+    config = runs.load_run_config(workdir)
+    perturbation, options = configs.eval_conditions(config.task)[condition]
+    levels = [float(x) for x in tasks.levels(config.task, perturbation,
+                                             config.env.get("robot", "dm"))]
+    policy = runs.load_policy(workdir)
+    latents = list(range(policy.num_latents))
+    seed = int(config.eval.seed)
+    cache = ev.EnvCache(runs.eval_env_factory(config, perturbation, **options))
+    with open(os.path.join(workdir, "eval", f"{condition}.json")) as f:
+        committed = json.load(f)
+    per_level, steps = [], 0
+    for i, level in enumerate(levels):
+        entry = {"level": level}
+        for mode in MODES:
+            pool = Pool(cache, policy, level, i, seed, latents, mode == "deterministic")
+            oracle = [float(np.mean(pool.report(z, ORACLE_EPISODES))) for z in latents]
+            reported = [float(np.mean(pool.report(z, N_REPORT))) for z in latents]
+            choices = {}
+            for strategy in STRATEGIES:
+                for budget in BUDGETS:
+                    out = ev.select_with_budget(strategy, budget, latents, pool.select_run,
+                                                ucb_c=UCB_C)
+                    choices[f"{strategy}-{budget}"] = {
+                        "selected": out["selected_latent"], "episodes": out["episodes"],
+                        "spent": out["spent"]}
+            entry[mode] = {"oracle_means": oracle, "reported_means": reported,
+                           "choices": choices}
+            steps += pool.env_steps
+        det = entry["deterministic"]
+        z = det["choices"][f"exhaustive-{N_SELECT * len(latents)}"]["selected"]
+        entry["matches_committed"] = (z == committed["selected_latent"][i]
+                                      and det["reported_means"][z]
+                                      == committed["reported_return"][i])
+        per_level.append(entry)
+    seconds = time.perf_counter() - t0
+    return {"run": run, "method": config.method, "seed": int(config.seed),
+            "condition": condition, "levels": per_level, "env_steps": steps,
+            "seconds": seconds}
+
+
+def summarise(jobs: list[dict]) -> dict:
+    """Per mode, method, strategy and budget: reported return, regret, share of levels with no
+    regret, and against exhaustive at the same budget: mean reported difference, levels won and
+    lost (oracle value better / worse by more than TOL)."""
+    out = {}
+    for mode in MODES:
+        for method in METHOD_NAMES:
+            items = [lv[mode] for j in jobs if j["method"] == method for lv in j["levels"]]
+            if not items:
+                continue
+            for strategy in STRATEGIES:
+                for budget in BUDGETS:
+                    key = f"{strategy}-{budget}"
+                    rep, reg, opt, diff, won, lost, spent = [], [], [], [], 0, 0, []
+                    for it in items:
+                        z = it["choices"][key]["selected"]
+                        zx = it["choices"][f"exhaustive-{budget}"]["selected"]
+                        v = it["oracle_means"]
+                        rep.append(it["reported_means"][z])
+                        reg.append(max(v) - v[z])
+                        opt.append(reg[-1] <= TOL)
+                        diff.append(it["reported_means"][z] - it["reported_means"][zx])
+                        won += v[z] > v[zx] + TOL
+                        lost += v[z] < v[zx] - TOL
+                        spent.append(it["choices"][key]["spent"])
+                    out[f"{mode}/{method}/{key}"] = {
+                        "mode": mode, "method": method, "strategy": strategy,
+                        "budget": budget, "levels": len(items),
+                        "reported_return": float(np.mean(rep)),
+                        "regret": float(np.mean(reg)), "regret_max": float(np.max(reg)),
+                        "optimal_fraction": float(np.mean(opt)),
+                        "reported_minus_exhaustive": float(np.mean(diff)),
+                        "won_vs_exhaustive": int(won), "lost_vs_exhaustive": int(lost),
+                        "mean_spent": float(np.mean(spent)),
+                    }
+    return out
+
+
+def table(summary: dict) -> str:
+    lines = []
+    for mode in MODES:
+        lines += [f"### {mode} episodes", "",
+                  "Mean regret over levels (`max v − v(selected)`, v: 20 fresh episodes per "
+                  "latent), share of levels with regret ≤ 0.001, and levels lost / won against "
+                  "exhaustive at the same budget; mean reported return in the last column "
+                  "(B = 5 … 25).", "",
+                  "| method | strategy | " + " | ".join(f"B={b}" for b in BUDGETS)
+                  + " | reported return, B=5 / 10 / 15 / 25 |",
+                  "|---|---|" + "---|" * (len(BUDGETS) + 1)]
+        for method, name in METHOD_NAMES.items():
+            for strategy in STRATEGIES:
+                cells, reps = [], []
+                for b in BUDGETS:
+                    s = summary.get(f"{mode}/{method}/{strategy}-{b}")
+                    if s is None:
+                        break
+                    wl = ("" if strategy == "exhaustive" else
+                          f", −{s['lost_vs_exhaustive']}/+{s['won_vs_exhaustive']}")
+                    cells.append(f"{s['regret']:.3f} ({100 * s['optimal_fraction']:.0f}%{wl})")
+                    reps.append(f"{s['reported_return']:.2f}")
+                if cells:
+                    lines.append(f"| {name} | {strategy} | " + " | ".join(cells)
+                                 + " | " + " / ".join(reps) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def losses(jobs: list[dict]) -> str:
+    """Every level where halving or UCB chose a latent worse (oracle value, by more than TOL)
+    than exhaustive at the same budget."""
+    lines = ["### Where a budgeted strategy loses to exhaustive at the same budget", "",
+             "| mode | run | condition | level | B | strategy | chose (v) | exhaustive chose (v) "
+             "| episodes per latent |", "|---|---|---|---|---|---|---|---|---|"]
+    for mode in MODES:
+        for j in jobs:
+            for lv in j["levels"]:
+                it = lv[mode]
+                v = it["oracle_means"]
+                for budget in BUDGETS:
+                    zx = it["choices"][f"exhaustive-{budget}"]["selected"]
+                    for strategy in STRATEGIES[1:]:
+                        c = it["choices"][f"{strategy}-{budget}"]
+                        if v[c["selected"]] < v[zx] - TOL:
+                            lines.append(
+                                f"| {mode} | {j['run']} | {j['condition']} | {lv['level']:g} "
+                                f"| {budget} | {strategy} | {c['selected']} "
+                                f"({v[c['selected']]:.2f}) | {zx} ({v[zx]:.2f}) "
+                                f"| {c['episodes']} |")
+    return "\n".join(lines) + "\n"
+
+
+def figure(summary: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(len(MODES), len(METHOD_NAMES), figsize=(9, 6.5), sharex=True,
+                             squeeze=False)
+    for r, mode in enumerate(MODES):
+        for c, (method, name) in enumerate(METHOD_NAMES.items()):
+            ax = axes[r][c]
+            for strategy, marker in zip(STRATEGIES, "osd", strict=True):
+                ys = [summary[f"{mode}/{method}/{strategy}-{b}"]["regret"] for b in BUDGETS]
+                ax.plot(BUDGETS, ys, marker=marker, label=strategy)
+            ax.set_title(f"{name}, {mode} episodes", fontsize=10)
+            ax.set_xticks(BUDGETS)
+            ax.grid(alpha=0.3)
+            if r == len(MODES) - 1:
+                ax.set_xlabel("selection budget B (episodes, K = 5 latents)")
+            if c == 0:
+                ax.set_ylabel("mean regret (return)")
+    axes[0][0].legend()
+    fig.suptitle("nav2d paper-budget runs: selection regret against budget "
+                 "(3 seeds × 5 conditions × all levels)", fontsize=10)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    fig.savefig(path, dpi=110)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--runs_root", default="results/nav2d_paper")
+    parser.add_argument("--out", default="results/selection_budget")
+    parser.add_argument("--figure", default="docs/img/selection_budget.png")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--runs", default=",".join(RUNS))
+    parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    args = parser.parse_args()
+    os.environ.setdefault("MUJOCO_GL", "disable")
+    t0 = time.perf_counter()
+    todo = [(r, c) for r in args.runs.split(",") for c in args.conditions.split(",")]
+    jobs = []
+    ctx = multiprocessing.get_context("spawn")
+    with futures.ProcessPoolExecutor(max(1, args.workers), mp_context=ctx) as pool:
+        running = {pool.submit(evaluate_job, args.runs_root, r, c): (r, c) for r, c in todo}
+        for done, job in enumerate(futures.as_completed(running), start=1):
+            result = job.result()
+            jobs.append(result)
+            print(f"[selection_budget] {result['run']} {result['condition']}: "
+                  f"{len(result['levels'])} levels, {result['env_steps']} env steps, "
+                  f"{result['seconds']:.0f}s ({done}/{len(todo)}, "
+                  f"{time.perf_counter() - t0:.0f}s)", file=sys.stderr, flush=True)
+    jobs.sort(key=lambda j: (RUNS.index(j["run"]) if j["run"] in RUNS else 99, j["run"],
+                             CONDITIONS.index(j["condition"])))
+    summary = summarise(jobs)
+    matches = [lv["matches_committed"] for j in jobs for lv in j["levels"]]
+    wall = time.perf_counter() - t0
+    os.makedirs(args.out, exist_ok=True)
+    record = {
+        "grid": {"runs": [r for r, _ in todo[::len(args.conditions.split(","))]],
+                 "conditions": args.conditions.split(","), "strategies": STRATEGIES,
+                 "budgets": BUDGETS, "ucb_c": UCB_C, "modes": MODES, "n_select": N_SELECT,
+                 "n_report": N_REPORT, "oracle_episodes": ORACLE_EPISODES, "tol": TOL},
+        "committed_exhaustive_25_matches": {"levels": len(matches), "equal": int(sum(matches))},
+        "summary": summary,
+        "jobs": jobs,
+        "wall_seconds": wall,
+        "env_steps": int(sum(j["env_steps"] for j in jobs)),
+    }
+    with open(os.path.join(args.out, "selection_budget.json"), "w") as f:
+        json.dump(record, f, indent=None, separators=(",", ":"))
+        f.write("\n")
+    with open(os.path.join(args.out, "table.md"), "w") as f:
+        f.write(table(summary) + "\n" + losses(jobs))
+    figure(summary, args.figure)
+    print(table(summary))
+    print(f"exhaustive B=25 = committed eval files at {sum(matches)}/{len(matches)} levels; "
+          f"{record['env_steps']} env steps, wall {wall:.0f}s", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
