@@ -59,6 +59,33 @@ def test_smerl_latents_are_distinct_and_near_optimal():
     seeds at this budget, docs/agents.md). Hence: most latents within epsilon, all within 2 eps.
     """
     agent, episodes = train("smerl", 20_000, seed=0, r_sac=R_SAC)
+    check_smerl_learned(agent, episodes)
+
+
+@pytest.mark.slow
+def test_smerl_in_a_population_learns_as_standalone():
+    """The same check on SMERL seed 0 trained as a member of an agents.Population (beside a
+    SMERL seed 1 and a SAC+DIAYN member): the population is an execution strategy, so the
+    member learns as a standalone run does."""
+    from agents.population import Population
+
+    config = {**PAPER_NAV2D}
+    members, loops, rows = [], [], []
+    for method, seed in (("smerl", 0), ("smerl", 1), ("sac_diayn", 2)):
+        env = make_nav2d(seed)
+        cfg = method_config(method, **config, **({"r_sac": R_SAC} if method == "smerl" else {}))
+        members.append(DiversityAgent(env.observation_spec(), env.action_spec(), cfg,
+                                      seed=seed))
+        loops.append(EnvironmentLoop(env, members[-1]))
+    population = Population(members)
+    for _ in range(20_000):
+        out = population.step(loops)
+        if out[0] is not None:
+            rows.append(out[0])
+    check_smerl_learned(members[0], rows)
+
+
+def check_smerl_learned(agent, episodes):
     assert agent.threshold == pytest.approx(R_SAC - EPS)
     recent = episodes[-100:]
     accuracy = np.mean([e["discriminator_accuracy"] for e in recent])
