@@ -10,7 +10,8 @@ selection and one reported episode per level. A run's fingerprint is four SHA-25
 
 - ``metrics``: metrics.csv without its timing columns (steps_per_second, wall_time),
 - ``final``: final.json without wall_time and the code commits,
-- ``policy``: every tensor of checkpoints/policy.pt (name, dtype, shape, bytes),
+- ``policy``: every entry of checkpoints/policy.pt but the agent config (tensors by name,
+  dtype, shape and bytes; a config field added at its default changes no number),
 - ``eval``: the eval JSON without its timing fields,
 
 plus a few of the numbers themselves, so that a difference is readable. CPU runs with one torch
@@ -92,6 +93,13 @@ def _tensors(state, prefix: str = "") -> list:
     return out
 
 
+def _without_config(obj):
+    """The checkpoint without the agent config it carries (at any depth)."""
+    if isinstance(obj, dict):
+        return {k: _without_config(v) for k, v in obj.items() if k != "config"}
+    return obj
+
+
 def fingerprint_run(workdir: str, condition: str) -> dict:
     with open(os.path.join(workdir, "final.json")) as f:
         final = _strip(json.load(f))
@@ -101,7 +109,10 @@ def fingerprint_run(workdir: str, condition: str) -> dict:
                         weights_only=False)
     metrics = _metrics_rows(workdir)
     return {
-        "metrics": _digest(metrics), "final": _digest(final), "policy": _digest(_tensors(policy)),
+        "metrics": _digest(metrics), "final": _digest(final),
+        # (the agent config inside is config.json's business: a new config field at its
+        # default changes no number)
+        "policy": _digest(_tensors(_without_config(policy))),
         "eval": _digest(ev),
         "readable": {"metrics_rows": len(metrics),
                      "latent_returns": final.get("latent_returns"),
