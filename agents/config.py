@@ -10,8 +10,12 @@ Defaults are the paper's continuous-control values (appendix Table 3); ``PAPER_N
 | diayn     | 5 | 0           | 1     | off  | log q(z|s') - log p(z)               |
 | sac_diayn | 5 | 1           | 0.5   | off  | r + 0.5 (log q(z|s') - log p(z))     |
 | smerl     | 5 | 1           | 10    | on   | r + 1[R >= thr] 10 (log q - log p)   |
+| smerl_lagrange | 5 | 1      | 10    | λ_z  | r + 10 / (1 + λ_z) (log q - log p)   |
 
-(R: the transition's episode's own final task return; thr = r_sac - eps_fraction |r_sac|.)
+(R: the transition's episode's own final task return; thr = r_sac - eps_fraction |r_sac|;
+λ_z >= 0: latent z's Lagrange multiplier on R_z >= thr, by dual ascent, docs/beyond_smerl.md.)
+The options beyond the paper (``lagrange``, ``latent_temperature``, ``online_r_star``) combine
+with any gated preset.
 """
 
 from __future__ import annotations
@@ -30,6 +34,10 @@ _PRESETS: dict[str, dict[str, Any]] = {
     "diayn": dict(num_latents=5, task_weight=0.0, alpha=1.0, gate=False),
     "sac_diayn": dict(num_latents=5, task_weight=1.0, alpha=0.5, gate=False),
     "smerl": dict(num_latents=5, task_weight=1.0, alpha=10.0, gate=True),
+    # SMERL with a Lagrange multiplier per latent on R_z >= threshold instead of the hard gate
+    # (docs/beyond_smerl.md)
+    "smerl_lagrange": dict(num_latents=5, task_weight=1.0, alpha=10.0, gate=True,
+                           lagrange=True),
 }
 METHODS = tuple(_PRESETS)  # the methods of this agent family: its presets, in table order
 
@@ -51,6 +59,13 @@ class DiversityConfig:
     threshold: float | None = None  # absolute threshold; if None: r_sac - eps_fraction*|r_sac|
     r_sac: float | None = None      # return of a trained SAC agent on the training task
     eps_fraction: float = 0.1       # epsilon = eps_fraction * |r_sac|
+    # --- beyond SMERL (docs/beyond_smerl.md) ------------------------------------------------
+    lagrange: bool = False          # a multiplier per latent on R_z >= threshold, not the gate
+    dual_lr: float = 0.5            # dual ascent step per episode (violation in eps, clipped)
+    dual_window: int = 10           # a latent's return estimate: mean of its last N episodes
+    latent_temperature: bool = False  # one learned entropy coefficient per latent
+    online_r_star: bool = False     # R*: latent 0's own running return (latent 0: task only)
+    r_star_window: int = 10         # latent-0 episodes R* averages
     # --- SAC --------------------------------------------------------------------------------
     hidden_sizes: tuple[int, ...] = (256, 256)
     discriminator_hidden_sizes: tuple[int, ...] | None = None  # None: same as hidden_sizes
@@ -95,6 +110,9 @@ class DiversityConfig:
             "gamma": 0.0 <= self.gamma <= 1.0,
             "tau": 0.0 < self.tau <= 1.0,
             "eps_fraction": self.eps_fraction >= 0,
+            "dual_lr": self.dual_lr > 0,
+            "dual_window": self.dual_window >= 1,
+            "r_star_window": self.r_star_window >= 1,
             "alpha": self.alpha >= 0,
             "task_weight": self.task_weight >= 0,
             "updates_per_step": self.updates_per_step >= 1,
@@ -113,6 +131,11 @@ class DiversityConfig:
         if bad:
             raise ValueError("invalid DiversityConfig values: "
                              + ", ".join(f"{n}={getattr(self, n)!r}" for n in bad))
+        if (self.lagrange or self.online_r_star) and not self.gate:
+            raise ValueError("lagrange and online_r_star constrain a latent's return: they "
+                             "need gate=True (a gated preset such as smerl)")
+        if self.online_r_star and self.num_latents < 2:
+            raise ValueError("online_r_star needs num_latents >= 2 (latent 0 measures R*)")
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
             raise ValueError(f"device must be 'auto', 'cpu' or 'cuda[:N]', got {self.device!r}")
 
@@ -123,11 +146,14 @@ class DiversityConfig:
         return self.alpha > 0 and self.num_latents > 1
 
     def gate_threshold(self) -> float | None:
-        """The return threshold of the gate, or None when the gate is off."""
+        """The return threshold of the gate, or None when the gate is off. With
+        ``online_r_star`` it is +inf (gate shut) until latent 0 has a running return."""
         if not self.gate:
             return None
         if self.threshold is not None:
             return float(self.threshold)
+        if self.online_r_star:
+            return math.inf
         if self.r_sac is None:
             raise ValueError("the gated method needs DiversityConfig.r_sac (the return of a "
                              "trained SAC agent) or an absolute DiversityConfig.threshold")
@@ -156,12 +182,12 @@ class DiversityConfig:
 
 
 _INTS = ("num_latents", "batch_size", "updates_per_step", "learning_starts", "max_episode_steps",
-         "buffer_episodes", "num_threads")
+         "buffer_episodes", "num_threads", "dual_window", "r_star_window")
 _OPTIONAL_INTS = ("buffer_size",)
 _FLOATS = ("task_weight", "alpha", "eps_fraction", "learning_rate", "gamma", "tau",
-           "init_temperature", "log_std_min", "log_std_max")
+           "init_temperature", "log_std_min", "log_std_max", "dual_lr")
 _OPTIONAL_FLOATS = ("threshold", "r_sac", "target_entropy")
-_BOOLS = ("gate", "bf16")
+_BOOLS = ("gate", "bf16", "lagrange", "latent_temperature", "online_r_star")
 _SIZES = ("hidden_sizes", "discriminator_hidden_sizes")
 
 
@@ -204,6 +230,12 @@ def _check_fields(values: Mapping[str, Any]) -> None:
     if unknown:
         raise ValueError(f"unknown DiversityConfig field(s) {', '.join(map(repr, unknown))}; "
                          f"valid fields: {', '.join(valid)}")
+
+
+def needs_r_sac(values: Mapping[str, Any]) -> bool:
+    """Whether an agent section (a run config's ``agent``) lacks the R_SAC its gate needs."""
+    return (bool(values.get("gate")) and values.get("r_sac") is None
+            and values.get("threshold") is None and not values.get("online_r_star"))
 
 
 def method_config(method: str, **overrides: Any) -> DiversityConfig:

@@ -46,7 +46,7 @@ STAT_KEYS = ("critic_loss", "actor_loss", "temperature_loss", "temperature", "en
 
 # Config fields that fix the shapes of the networks and the buffer: a checkpoint must agree.
 _STRUCTURAL = ("num_latents", "hidden_sizes", "discriminator_hidden_sizes", "observation_keys",
-               "discriminator_keys")
+               "discriminator_keys", "latent_temperature")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,6 +56,8 @@ class UpdateTerms:
     policy_dim: int                 # leading observation columns the policy and critics see
     train_discriminator: bool       # K > 1
     diversity: bool                 # the intrinsic reward enters the SAC reward
+    latent_weights: bool            # the intrinsic reward is weighted per latent (coefficient)
+    latent_temperature: bool        # one entropy coefficient per latent
     gamma: float
     bf16: bool                      # bf16 autocast of the forward passes
     eye: torch.Tensor               # [K, K], one-hot latents
@@ -109,6 +111,8 @@ def training_reward(nets: Networks, batch: Batch, coef: Mapping[str, Any], terms
         log_q_next = nets.discriminator.log_prob(_disc_input(batch.next_obs, terms),
                                                  batch.latent)
     intrinsic = coef["alpha"] * (log_q_next + coef["log_k"])
+    if terms.latent_weights:  # smerl_lagrange: 1 / (1 + λ_z); online R*: 0 for latent 0
+        intrinsic = intrinsic * coef["latent_weight"][batch.latent]
     # SMERL: the episode's own final task return against R_SAC - epsilon; always open for
     # DIAYN and SAC+DIAYN (threshold -inf, gate_always).
     gate = ((batch.episode_complete | coef["gate_always"])
@@ -130,7 +134,10 @@ def smerl_losses(nets: Networks, batch: Batch, noise: torch.Tensor, coef: Mappin
     onehot = terms.eye[z]
     obs_z = torch.cat([batch.obs[:, :d], onehot], dim=1)            # policy input at s
     next_obs_z = torch.cat([batch.next_obs[:, :d], onehot], dim=1)  # policy input at s'
-    temperature = nets.log_temperature.detach().exp()
+    log_temperature = nets.log_temperature           # [] or, one per latent, [K]
+    if terms.latent_temperature:
+        log_temperature = log_temperature[z]          # [B]: each transition its latent's
+    temperature = log_temperature.detach().exp()
     autocast = functools.partial(_autocast, terms, obs_z.device)
 
     # 1. Reward: task part + gated intrinsic part (see training_reward).
@@ -164,13 +171,14 @@ def smerl_losses(nets: Networks, batch: Batch, noise: torch.Tensor, coef: Mappin
 
     # 5. Temperature: keep the policy's entropy near the target -|A|.
     log_prob = log_prob.detach()
-    temperature_loss = -(nets.log_temperature * (log_prob + coef["target_entropy"])).mean()
+    temperature_loss = -(log_temperature * (log_prob + coef["target_entropy"])).mean()
 
     total = disc_loss + critic_loss + actor_loss + temperature_loss
     if not terms.train_discriminator:
         disc_loss = disc_acc = terms.nan
     stats = torch.stack([
-        critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(), temperature,
+        critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(),
+        temperature.mean() if terms.latent_temperature else temperature,
         -log_prob.mean(), disc_loss.detach(), disc_acc, q.detach().mean(),
         reward.mean(), intrinsic.mean(), gate.mean()]).float()
     return total, stats
@@ -250,8 +258,10 @@ class DiversityAgent:
         self.policy_net.to(self.device)
         self.critic.to(self.device)
         self.discriminator.to(self.device)
-        self.nets = Networks(self.policy_net, self.critic, self.discriminator,
-                             torch.tensor(math.log(cfg.init_temperature), device=self.device))
+        log_t = torch.tensor(math.log(cfg.init_temperature), device=self.device)
+        if cfg.latent_temperature:
+            log_t = log_t.repeat(k)
+        self.nets = Networks(self.policy_net, self.critic, self.discriminator, log_t)
         self.target_critic = self.nets.target_critic
         self.log_temperature = self.nets.log_temperature
         # One fused Adam over every trained tensor (all share lr 3e-4; Adam is per-element, so
@@ -267,14 +277,23 @@ class DiversityAgent:
         # What the update computes (static) and the numbers it weighs its terms with.
         self.terms = UpdateTerms(
             policy_dim=d, train_discriminator=self._train_discriminator,
-            diversity=cfg.diversity, gamma=cfg.gamma, bf16=cfg.bf16, eye=self._eye,
+            diversity=cfg.diversity, latent_weights=cfg.lagrange or cfg.online_r_star,
+            latent_temperature=cfg.latent_temperature, gamma=cfg.gamma, bf16=cfg.bf16,
+            eye=self._eye,
             disc_cols=None if self._disc_all else self._disc_cols,
             nan=torch.tensor(float("nan"), device=self.device),
             zero=torch.zeros((), device=self.device))
         self.coefficients = {
             "task_weight": cfg.task_weight, "alpha": cfg.alpha, "log_k": self._log_k,
             "target_entropy": self._target_entropy}
+        self.coefficients_version = 0  # bumped at every change (a population re-reads them)
+        # beyond SMERL: per-latent multipliers and return windows, R* from latent 0
+        self.multipliers = [0.0] * k
+        self._latent_returns: list[list[float]] = [[] for _ in range(k)]
+        self._r_star_returns: list[float] = []
+        self.r_star: float | None = None
         self.threshold = self._threshold  # the gate's numbers (see the setter)
+        self._set_latent_weights()
         # update()'s keys that are numbers whenever learning runs (a NaN there is divergence;
         # the others are NaN by design for some methods): smerl_dmc.loop checks them.
         self.finite_stat_keys = tuple(
@@ -328,8 +347,25 @@ class DiversityAgent:
         is open when (the episode is complete or the gate is always open) and its final task
         return >= threshold: always open is threshold -inf with ``gate_always``."""
         self._threshold = None if value is None else float(value)
-        self.coefficients["threshold"] = -math.inf if value is None else float(value)
-        self.coefficients["gate_always"] = value is None
+        lagrange = self.config.lagrange  # (the multipliers replace the gate)
+        self.coefficients["threshold"] = (-math.inf if value is None or lagrange
+                                          else float(value))
+        self.coefficients["gate_always"] = value is None or lagrange
+        self.coefficients_version += 1
+
+    def _set_latent_weights(self) -> None:
+        """The intrinsic reward's weight per latent: 1 / (1 + λ_z) with ``lagrange``; 0 for
+        latent 0 with ``online_r_star`` (it optimises the task alone and measures R*);
+        lagrange with online R* and no R* yet: 0 (no constraint to weigh against)."""
+        cfg = self.config
+        weights = [1.0 / (1.0 + lam) for lam in self.multipliers] if cfg.lagrange \
+            else [1.0] * self.num_latents
+        if cfg.online_r_star:
+            weights[0] = 0.0
+            if cfg.lagrange and self.r_star is None:
+                weights = [0.0] * self.num_latents
+        self.coefficients["latent_weight"] = torch.tensor(weights, device=self.device)
+        self.coefficients_version += 1
 
     # =========================================================================== observations
     def flatten(self, observation) -> np.ndarray:
@@ -408,7 +444,42 @@ class DiversityAgent:
                                      (logits.argmax(-1) == z).float().mean()]).tolist()
             summary["intrinsic_return"], summary["episode_discriminator_accuracy"] = stats
         self.num_episodes += 1
+        self._update_constraint(self._latent, task_return, summary)
         self.last_episode = summary
+
+    def _update_constraint(self, latent: int, task_return: float, summary: dict) -> None:
+        """The options beyond SMERL, at the end of an episode of ``latent``:
+
+        - ``online_r_star``: latent 0's episode returns (stochastic training episodes, the kind
+          R_SAC is measured on) over the last ``r_star_window`` give R*; the threshold is
+          R* - eps_fraction |R*| (the gate stays shut until latent 0 has finished an episode);
+        - ``lagrange``: projected dual ascent on latent z's multiplier, λ_z <- max(0, λ_z +
+          dual_lr clip((threshold - R̂_z) / ε, -1, 1)), R̂_z the mean of z's last
+          ``dual_window`` episode returns, ε = eps_fraction |R*|: the violation in units of
+          the slack, clipped so that a latent far below the bar (an untrained one) does not
+          pile up a multiplier it takes thousands of episodes to shed."""
+        cfg = self.config
+        if not (cfg.lagrange or cfg.online_r_star):
+            return
+        if cfg.online_r_star and latent == 0:
+            self._r_star_returns = (self._r_star_returns + [task_return])[-cfg.r_star_window:]
+            self.r_star = float(np.mean(self._r_star_returns))
+            self.threshold = self.r_star - cfg.eps_fraction * abs(self.r_star)
+            self._set_latent_weights()
+        if cfg.lagrange and not (cfg.online_r_star and latent == 0) \
+                and math.isfinite(self._threshold):
+            window = (self._latent_returns[latent] + [task_return])[-cfg.dual_window:]
+            self._latent_returns[latent] = window
+            reference = self.r_star if cfg.online_r_star else cfg.r_sac
+            slack = cfg.eps_fraction * abs(reference) if reference is not None else 0.0
+            scale = slack if slack > 0 else max(abs(self._threshold), 1.0)
+            violation = min(1.0, max(-1.0, (self._threshold - float(np.mean(window))) / scale))
+            self.multipliers[latent] = max(0.0, self.multipliers[latent]
+                                           + cfg.dual_lr * violation)
+            self._set_latent_weights()
+        if cfg.lagrange:
+            summary["multiplier"] = self.multipliers[latent]
+        summary["threshold"] = self._threshold
 
     def gate_open(self, task_return: float) -> bool:
         """Whether an episode with this task return gets the intrinsic reward."""
@@ -519,6 +590,10 @@ class DiversityAgent:
                     "eval": self._eval_gen.get_state()},
             "counters": {"env_steps": self.env_steps, "num_updates": self.num_updates,
                          "num_episodes": self.num_episodes},
+            "constraint": {"multipliers": list(self.multipliers),
+                           "latent_returns": [list(r) for r in self._latent_returns],
+                           "r_star_returns": list(self._r_star_returns),
+                           "r_star": self.r_star, "threshold": self._threshold},
             "episode": {"latent": self._latent, "length": self._episode_length,
                         "obs": None if self._obs is None else torch.from_numpy(self._obs.copy()),
                         "last_episode": self.last_episode},
@@ -572,6 +647,14 @@ class DiversityAgent:
         self._gen.set_state(state["rng"]["train"])
         self._latent_gen.set_state(state["rng"]["latent"])
         self._eval_gen.set_state(state["rng"]["eval"])
+        constraint = state.get("constraint")  # (absent in states written before the options)
+        if constraint is not None:
+            self.multipliers = [float(x) for x in constraint["multipliers"]]
+            self._latent_returns = [list(r) for r in constraint["latent_returns"]]
+            self._r_star_returns = list(constraint["r_star_returns"])
+            self.r_star = constraint["r_star"]
+            self.threshold = constraint["threshold"]
+            self._set_latent_weights()
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.num_updates = int(counters["num_updates"])

@@ -46,7 +46,7 @@ from smerl_dmc.replay import Batch
 SHARED_FIELDS = ("num_latents", "hidden_sizes", "discriminator_hidden_sizes",
                  "observation_keys", "discriminator_keys", "batch_size", "learning_rate",
                  "gamma", "tau", "bf16", "updates_per_step", "learning_starts", "log_std_min",
-                 "log_std_max")
+                 "log_std_max", "latent_temperature")
 _ADAM_BETAS = (0.9, 0.999)  # torch.optim.Adam's defaults, as DiversityAgent's optimiser uses
 _ADAM_EPS = 1e-8
 _INTRINSIC_STATS = ("intrinsic_mean", "gate_fraction")
@@ -115,10 +115,12 @@ class Population:
         self._import_optimizer_states()
 
         # ---- what the one-agent loss needs, per member (vmapped) and shared (static) ------
-        self.terms = dataclasses.replace(first.terms,
-                                         diversity=any(m.terms.diversity for m in members))
+        # a term any member computes is computed for all (neutral numbers for the others)
+        anyone = dict(diversity=any(m.terms.diversity for m in members),
+                      latent_weights=any(m.terms.latent_weights for m in members))
+        self.terms = dataclasses.replace(first.terms, **anyone)
         for i, m in enumerate(members):
-            mine = dataclasses.replace(m.terms, diversity=self.terms.diversity)
+            mine = dataclasses.replace(m.terms, **anyone)
             if not _same_terms(mine, self.terms):
                 raise ValueError(f"member {i} computes a different update (gamma, bf16, "
                                  "observation columns)")
@@ -149,11 +151,15 @@ class Population:
 
     # ------------------------------------------------------------------------- coefficients
     def refresh_coefficients(self) -> None:
-        """Re-reads every member's coefficients (call after changing a member's threshold)."""
+        """Re-reads every member's coefficients (``update`` does when a member's changed: a
+        new threshold, online R*, Lagrange weights)."""
+        self._coef_versions = [m.coefficients_version for m in self.members]
         coef = {}
         for key in self._coef_keys:
             values = [m.coefficients[key] for m in self.members]
-            if key == "gate_always":
+            if isinstance(values[0], torch.Tensor):  # per latent: [N, K]
+                coef[key] = torch.stack(values).to(self.device)
+            elif key == "gate_always":
                 coef[key] = torch.tensor(values, dtype=torch.bool, device=self.device)
             elif key == "threshold":  # compared with float64 episode returns
                 coef[key] = torch.tensor(values, dtype=torch.float64, device=self.device)
@@ -223,6 +229,8 @@ class Population:
         if not any(ready):
             return [None] * self.size
         mask = torch.tensor(ready, dtype=torch.float32, device=self.device)
+        if [m.coefficients_version for m in self.members] != self._coef_versions:
+            self.refresh_coefficients()
         for _ in range(self._updates_per_step):
             batches, noises = [], []
             for m, on in zip(self.members, ready, strict=True):

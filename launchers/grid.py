@@ -28,6 +28,7 @@ import json
 import os
 import re
 
+from agents import config as agents_config
 from launchers import common, configs, pool, runs
 
 RESERVED_KEYS = {"task": "--tasks", "method": "--methods", "seed": "--seeds"}
@@ -229,9 +230,8 @@ def expand(blocks, seeds, *, root: str, fixed: dict | None = None, r_sac: dict |
                             and task in r_sac:
                         overrides["agent.r_sac"] = repr(float(r_sac[task]))
                         config = _config(task, method, overrides, label)
-                    if needs_r_sac and config.agent.get("gate") \
-                            and config.agent.get("r_sac") is None \
-                            and config.agent.get("threshold") is None:
+                    if needs_r_sac and method in agents_config.METHODS \
+                            and agents_config.needs_r_sac(config.agent):
                         raise common.UserError(
                             f"{method} on {task} needs R_SAC: pass --r_sac=<return>, "
                             "--r_sac_from=<reproduce root or finished SAC run>, or "

@@ -33,6 +33,7 @@ class Method:
     featured: bool = False     # the method under study: the report's Tables 4-5, sub-optimality
     #                            figure and probability of improvement against the others
     latent_tables: bool = True  # per-latent selection tables (none for a single policy)
+    paper: bool = True          # one of the paper's methods (launchers.reproduce's default grid)
 
     @property
     def family(self) -> str:
@@ -46,11 +47,15 @@ _TABLE = (  # labels and markers of the official plotting script; SMERL black an
     Method("diayn", "DIAYN", dict(marker="+")),
     Method("sac_diayn", "SAC+DIAYN", dict(marker="D")),
     Method("smerl", "SMERL", dict(marker="x", color="black", linewidth=2.5), featured=True),
+    # beyond the paper: SMERL with a Lagrange multiplier per latent (docs/beyond_smerl.md)
+    Method("smerl_lagrange", "SMERL-Lagrange", dict(marker="x", color="black", linestyle="--"),
+           paper=False),
     # the paper trains RARL for 5x the env steps of SAC
     Method("rarl", "RARL", dict(marker="s"), budget_factor=5),
 )
 METHODS: dict[str, Method] = {m.name: m for m in _TABLE}
 ALL_METHODS: tuple[str, ...] = tuple(METHODS)
+PAPER_METHODS: tuple[str, ...] = tuple(m.name for m in _TABLE if m.paper)
 
 if set(ALL_METHODS) != set(agents.ALL_METHODS):
     raise ImportError("launchers/methods.py must name exactly the agents' methods: "

@@ -95,7 +95,9 @@ def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str
 
 
 def _default_methods() -> tuple[str, ...]:
-    return tuple(configs.ALL_METHODS)
+    from launchers import methods
+
+    return methods.PAPER_METHODS
 
 
 def plan(task: str, preset: str, methods=None, seeds=None) -> dict:

@@ -49,6 +49,13 @@ PRESETS = {
 }
 PRESETS["sensitivity"] = dict(blocks=PRESETS["fig6"]["blocks"] + PRESETS["fig7"]["blocks"],
                               seeds=("0",), evaluate=("obstacle", "force_pulse"))
+# Beyond SMERL (docs/beyond_smerl.md): SMERL, SMERL-Lagrange, SMERL with one temperature per
+# latent and SMERL with an online R*, 5 seeds each, on nav2d's barrier test from both sides.
+PRESETS["beyond_nav2d"] = dict(
+    blocks=[(("nav2d",), ("smerl", "smerl_lagrange"), ()),
+            (("nav2d",), ("smerl",), ("agent.latent_temperature=True",)),
+            (("nav2d",), ("smerl",), ("agent.online_r_star=True",))],
+    seeds=("0", "1", "2", "3", "4"), evaluate=("barrier_plus", "barrier_minus"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from absl import flags
 
+from agents import config as agents_config
 from launchers import common, configs, runs
 from smerl_dmc import checkpoint, evaluation, files
 from smerl_dmc.loop import EnvironmentLoop, NonFiniteError
@@ -177,8 +178,8 @@ def prepare(config, workdir: str):
         torch.set_num_threads(threads)
     if runs.is_finished(workdir):  # (the other refusals wait for the lock: a running writer
         return None                # is what a second command should hear about first)
-    if config.agent.get("gate") and config.agent.get("r_sac") is None \
-            and config.agent.get("threshold") is None:  # the gate needs its threshold
+    if config.method in agents_config.METHODS \
+            and agents_config.needs_r_sac(config.agent):  # the gate needs its threshold
         raise common.UserError(f"{config.method} needs R_SAC (its gate is on): pass "
                                "--config.agent.r_sac=<return of a trained SAC run> "
                                "(launchers.reproduce measures it) or "

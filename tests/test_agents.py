@@ -60,8 +60,9 @@ def add_episode(agent, rewards, latent, obs=None, terminal=False):
 def test_method_presets():
     expect = {"sac": (1, 1.0, 0.0, False), "sac_k": (5, 1.0, 0.0, False),
               "diayn": (5, 0.0, 1.0, False), "sac_diayn": (5, 1.0, 0.5, False),
-              "smerl": (5, 1.0, 10.0, True)}
+              "smerl": (5, 1.0, 10.0, True), "smerl_lagrange": (5, 1.0, 10.0, True)}
     assert tuple(expect) == agents.METHODS
+    assert method_config("smerl_lagrange").lagrange and not method_config("smerl").lagrange
     for method, (k, w, alpha, gate) in expect.items():
         cfg = method_config(method)
         assert (cfg.num_latents, cfg.task_weight, cfg.alpha, cfg.gate) == (k, w, alpha, gate)

@@ -1,0 +1,158 @@
+"""The options beyond SMERL (docs/beyond_smerl.md): a Lagrange multiplier per latent, one
+temperature per latent, an online R* from latent 0; each a config of the one DiversityAgent,
+each also in a population."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from test_agents_helpers import PointEnv
+
+from agents import DiversityAgent, method_config
+from agents.config import needs_r_sac
+from agents.population import Population
+from smerl_dmc.loop import EnvironmentLoop
+
+BASE = dict(hidden_sizes=(32, 32), batch_size=64, max_episode_steps=100, buffer_episodes=20,
+            learning_starts=100, eps_fraction=0.05)
+
+
+def _agent(method="smerl", seed=0, steps=0, **overrides):
+    env = PointEnv()
+    agent = DiversityAgent(env.observation_spec(), env.action_spec(),
+                           method_config(method, **{**BASE, **overrides}), seed=seed)
+    if steps:
+        EnvironmentLoop(env, agent).run(steps)
+    return agent
+
+
+def _end_episode(agent, latent, task_return):
+    """Feeds the constraint bookkeeping one finished episode of ``latent``."""
+    summary = {}
+    agent._update_constraint(latent, task_return, summary)
+    return summary
+
+
+def test_lagrange_multiplier_rises_below_and_fades_above_the_threshold():
+    agent = _agent("smerl_lagrange", r_sac=-10.0, dual_lr=0.1, dual_window=1)  # R̂: last only
+    thr, eps = agent.threshold, 0.05 * 10.0
+    assert thr == pytest.approx(-10.5)
+    assert agent.coefficients["gate_always"] and agent.coefficients["threshold"] == -math.inf
+    s = _end_episode(agent, 2, thr - 0.5 * eps)        # half an eps short: += 0.1 * 0.5
+    assert s["multiplier"] == pytest.approx(0.05)
+    _end_episode(agent, 2, thr - 30 * eps)             # far short: the step is clipped at 1
+    assert agent.multipliers[2] == pytest.approx(0.15)
+    assert float(agent.coefficients["latent_weight"][2]) == pytest.approx(1 / 1.15)
+    assert agent.multipliers[:2] == [0.0, 0.0]         # other latents untouched
+    _end_episode(agent, 2, thr + 10 * eps)             # above: down by at most 0.1, never < 0
+    _end_episode(agent, 2, thr + 10 * eps)
+    assert agent.multipliers[2] == 0.0
+    assert float(agent.coefficients["latent_weight"][2]) == 1.0
+
+
+def test_lagrange_weights_the_intrinsic_reward_of_each_transition_by_its_latent():
+    agent = _agent("smerl_lagrange", r_sac=-10.0, steps=400)
+    batch = agent.buffer.sample(64, torch.Generator().manual_seed(0))
+    agent.multipliers = [0.0] * 5
+    agent._set_latent_weights()
+    _, plain, gate = agent.training_reward(batch)
+    assert torch.all(gate == 1.0)                      # the multiplier replaces the gate
+    agent.multipliers = [0.0, 1.0, 3.0, 0.0, 9.0]
+    agent._set_latent_weights()
+    reward, weighted, _ = agent.training_reward(batch)
+    w = torch.tensor([1.0, 0.5, 0.25, 1.0, 0.1])[batch.latent]
+    torch.testing.assert_close(weighted, plain * w)
+    torch.testing.assert_close(reward, batch.reward + plain * w)
+
+
+def test_latent_temperature_learns_one_coefficient_per_latent_from_its_own_transitions():
+    agent = _agent("smerl", r_sac=-10.0, latent_temperature=True, steps=400)
+    assert agent.log_temperature.shape == (5,)
+    batch = agent.buffer.sample(64, torch.Generator().manual_seed(0))
+    batch = batch._replace(latent=torch.full_like(batch.latent, 3))  # latent 3 only
+    before = agent.log_temperature.detach().clone()
+    agent.sgd_step(batch, torch.randn(2, 64, 2, generator=torch.Generator().manual_seed(1)))
+    grad = agent.log_temperature.grad
+    assert grad[3] != 0 and torch.all(grad[[0, 1, 2, 4]] == 0)
+    assert agent.log_temperature.detach()[3] != before[3]  # (the others move by momentum)
+
+
+def test_online_r_star_comes_from_latent_0_which_gets_no_intrinsic_reward():
+    agent = _agent("smerl", online_r_star=True, r_star_window=2)
+    assert not needs_r_sac(agent.config.to_dict())
+    assert agent.threshold == math.inf                 # shut until latent 0 has a return
+    assert agent.coefficients["latent_weight"].tolist() == [0.0, 1.0, 1.0, 1.0, 1.0]
+    _end_episode(agent, 3, -5.0)                       # other latents do not define R*
+    assert agent.r_star is None
+    _end_episode(agent, 0, -10.0)
+    _end_episode(agent, 0, -12.0)
+    _end_episode(agent, 0, -14.0)                      # window 2: mean of -12, -14
+    assert agent.r_star == pytest.approx(-13.0)
+    assert agent.threshold == pytest.approx(-13.0 - 0.05 * 13.0)
+    assert agent.coefficients["threshold"] == pytest.approx(agent.threshold)
+
+
+def test_lagrange_with_online_r_star_waits_for_r_star():
+    agent = _agent("smerl_lagrange", online_r_star=True)
+    assert agent.coefficients["latent_weight"].tolist() == [0.0] * 5
+    _end_episode(agent, 1, -50.0)                      # no R*: no multiplier update
+    assert agent.multipliers == [0.0] * 5
+    _end_episode(agent, 0, -10.0)
+    assert agent.coefficients["latent_weight"].tolist() == [0.0, 1.0, 1.0, 1.0, 1.0]
+    _end_episode(agent, 1, -50.0)
+    assert agent.multipliers[1] > 0
+
+
+def test_options_need_a_gated_preset_and_latent_0():
+    with pytest.raises(ValueError, match="gate"):
+        method_config("sac_diayn", lagrange=True)
+    with pytest.raises(ValueError, match="num_latents"):
+        method_config("smerl", online_r_star=True, num_latents=1)
+    with pytest.raises(ValueError, match="dual_lr"):
+        method_config("smerl_lagrange", r_sac=-1.0, dual_lr=0.0)
+
+
+def test_constraint_state_survives_a_checkpoint():
+    agent = _agent("smerl_lagrange", online_r_star=True, steps=0)
+    for z, r in ((0, -10.0), (1, -30.0), (2, -11.0), (0, -9.0)):
+        _end_episode(agent, z, r)
+    copy = _agent("smerl_lagrange", online_r_star=True, steps=0)
+    copy.load_state_dict(agent.state_dict())
+    assert copy.multipliers == agent.multipliers and copy.r_star == agent.r_star
+    assert copy.threshold == agent.threshold
+    for key, value in agent.coefficients.items():
+        if isinstance(value, torch.Tensor):
+            assert torch.equal(copy.coefficients[key], value), key
+        else:
+            assert copy.coefficients[key] == value, key
+
+
+@pytest.mark.parametrize("options", [
+    dict(lagrange=True), dict(online_r_star=True), dict(latent_temperature=True)])
+def test_population_member_equals_standalone_with_each_option(options):
+    """A population mixing plain SMERL with an option (or, for the temperature, only option
+    members: its shape differs) updates each member as its standalone twin does."""
+    plain = {} if options.get("latent_temperature") else None
+    specs = [("smerl", 0, {**options, "r_sac": -300.0}), ("smerl", 1, {**options,
+                                                                        "r_sac": -300.0})]
+    if plain is None:
+        specs.append(("smerl", 2, {"r_sac": -300.0}))
+    members = [_agent(m, s, 400, **o) for m, s, o in specs]
+    twins = [_agent(m, s, 400, **o) for m, s, o in specs]
+    if options.get("lagrange"):  # distinct weights per latent
+        for a in (members[0], twins[0]):
+            a.multipliers = [0.0, 1.0, 3.0, 0.0, 9.0]
+            a._set_latent_weights()
+    pop = Population(members)
+    g = torch.Generator().manual_seed(5)
+    batches = [a.buffer.sample(64, g) for a in members]
+    noise = [torch.randn((2, 64, 2), generator=g) for _ in members]
+    from smerl_dmc.replay import Batch
+    stacked = Batch(*(torch.stack(f) for f in zip(*batches, strict=True)))
+    stats = pop.sgd_step(stacked, torch.stack(noise), torch.ones(len(members)))
+    for i, twin in enumerate(twins):
+        np.testing.assert_allclose(stats[i].numpy(), twin.sgd_step(batches[i], noise[i]).numpy(),
+                                   equal_nan=True, rtol=2e-4, atol=2e-6)
+        for a, b in zip(members[i].nets.parameters(), twin.nets.parameters(), strict=True):
+            torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)
