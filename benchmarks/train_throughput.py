@@ -54,6 +54,9 @@ from smerl_dmc import evaluation  # noqa: E402
 from smerl_dmc.loop import EnvironmentLoop  # noqa: E402
 
 LEARNING_STARTS = 1000
+# Network sizes and batch of every trainer (ours and SB3 alike): the benchmark's 2x256 and 256,
+# or with --net=paper the task's paper values (nav2d: 2x32, batch 128; the others: the same).
+NET = dict(hidden_sizes=(256, 256), batch_size=256)
 
 
 # ------------------------------------------------------------------------------ trainers
@@ -66,7 +69,8 @@ class Ours:
         self.episode_steps = configs.EPISODE_STEPS[task]
         cfg = agents.method_config(
             "smerl", r_sac=1e6, bf16=bf16, learning_starts=LEARNING_STARTS, num_threads=1,
-            max_episode_steps=configs.EPISODE_STEPS[task], buffer_episodes=200, device=device)
+            max_episode_steps=configs.EPISODE_STEPS[task], buffer_episodes=200, device=device,
+            **NET)
         self.agent = agents.DiversityAgent(self.env.observation_spec(), self.env.action_spec(),
                                            cfg, seed=seed)
         self.loop = EnvironmentLoop(self.env, self.agent)
@@ -92,7 +96,7 @@ class OursPopulation:
         self.episode_steps = configs.EPISODE_STEPS[task]
         cfg = agents.method_config(
             "smerl", r_sac=1e6, bf16=bf16, learning_starts=LEARNING_STARTS, num_threads=1,
-            max_episode_steps=self.episode_steps, buffer_episodes=200, device=device)
+            max_episode_steps=self.episode_steps, buffer_episodes=200, device=device, **NET)
         members, self.loops = [], []
         for seed in range(size):
             env = tasks.load(task, seed=seed)
@@ -120,8 +124,9 @@ class SB3:
         import tasks.gym
         self.model = sb3.SAC(
             "MlpPolicy", tasks.gym.make(task, seed=seed), learning_starts=LEARNING_STARTS,
-            batch_size=256, buffer_size=200_000, train_freq=1, gradient_steps=1,
-            policy_kwargs=dict(net_arch=[256, 256]), seed=seed, device=device, verbose=0)
+            batch_size=NET["batch_size"], buffer_size=200_000, train_freq=1, gradient_steps=1,
+            policy_kwargs=dict(net_arch=list(NET["hidden_sizes"])), seed=seed, device=device,
+            verbose=0)
         # No outputs (SB3's default logger makes a /tmp/SB3-<date> folder at every learn()).
         self.model.set_logger(sb3.common.logger.Logger(folder=None, output_formats=[]))
 
@@ -177,7 +182,9 @@ def section_train(args) -> dict:
             w, c = timed(trainers[name].run, args.burst)
             wall[name].append(steps / w)
             cpu[name].append(steps / c)
-    print(f"\n[train] {args.task}, 2x256, batch 256, 1 update/step, 1 thread; "
+    net = "x".join(map(str, NET["hidden_sizes"]))
+    print(f"\n[train] {args.task}, {net} ({len(NET['hidden_sizes'])} layers), batch "
+          f"{NET['batch_size']}, 1 update/step, 1 thread; "
           f"{args.rounds} interleaved rounds of {args.burst} steps (median)")
     print("(a population's figures are agent-steps: its members' env steps together)")
     print(f"{'config':<17} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
@@ -327,6 +334,9 @@ def main() -> None:
     parser.add_argument("--device", default="auto",
                         help="auto (CUDA when present, ours and SB3 alike), cpu or cuda")
     parser.add_argument("--burst", type=int, default=250)
+    parser.add_argument("--net", default="2x256", choices=["2x256", "paper"],
+                        help="network sizes and batch of every trainer: 2x256 and 256, or the "
+                        "task's paper values (nav2d: 2x32, batch 128)")
     parser.add_argument("--pop-sizes", default="1,3,5,15",
                         help="train section: populations of these sizes (ours-pop<N>-fp32 and "
                         "-bf16); '' for none")
@@ -341,6 +351,9 @@ def main() -> None:
     parser.add_argument("--worker", default="", help=argparse.SUPPRESS)
     args = parser.parse_args()
     args.pop_sizes = [int(n) for n in args.pop_sizes.split(",") if n]
+    if args.net == "paper" and args.task == "nav2d":
+        NET.update(hidden_sizes=agents.PAPER_NAV2D["hidden_sizes"],
+                   batch_size=agents.PAPER_NAV2D["batch_size"])
     if args.worker:
         worker_main(args)
         return
