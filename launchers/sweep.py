@@ -224,8 +224,10 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
                 states[name] = {"status": "running", "log": job.log}
             jobs.append(job)
         _write_sweep_json(root, {**header, "state": "training"}, run_list, states)
-        on_phase("train", f"{len(run_list)} runs in {root}: {len(run_list) - len(jobs)} already "
-                 f"finished, {len(jobs)} to train on {backend.describe()}")
+        processes = (f" in {len(jobs)} processes" if len(jobs) != len(to_train) else "")
+        on_phase("train", f"{len(run_list)} runs in {root}: {len(run_list) - len(to_train)} "
+                 f"already finished, {len(to_train)} to train{processes} on "
+                 f"{backend.describe()}")
         if jobs:
             backend.run(jobs)
         by_name = {run.name: run for run in run_list}
