@@ -1,0 +1,218 @@
+"""Training-side analysis of the beyond-SMERL runs: per-latent traces and the latents' training
+returns against the threshold (docs/beyond_smerl.md).
+
+    python benchmarks/beyond_smerl.py --runs 'results/beyond_nav2d/nav2d-*' \\
+        --out results/beyond_nav2d --figure docs/img/beyond_nav2d_traces.png
+
+Reads each run's config.json, final.json and metrics.csv(.gz) (episode rows) and writes:
+
+- ``training.md`` / ``training.json``: per variant (method and options) and seed, each latent's
+  final deterministic and stochastic return on the training task, the run's final threshold,
+  how many latents end within it (stochastic mean >= threshold), and each latent's fraction of
+  its last 20% of episodes that met the threshold (task return >= the threshold in force);
+- the figure: per variant, the fraction of episodes meeting the threshold per latent over
+  training (10 bins), and for SMERL-Lagrange each latent's multiplier λ_z, and for the online R*
+  each seed's threshold over training. Latent indices mean nothing across seeds, so each seed's
+  latents are ranked by their last-20% fraction (worst first) and the k-th ranked latents are
+  averaged over seeds.
+
+The evaluation side (the barrier, per perturbation, with bootstrap CIs) is the report's:
+``python -m launchers.report --runs=... --out=...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import glob
+import gzip
+import json
+import math
+import os
+from collections import defaultdict
+
+import numpy as np
+
+BINS = 10
+
+
+def _rows(workdir: str) -> list[dict]:
+    path = os.path.join(workdir, "metrics.csv")
+    opener = open
+    if not os.path.exists(path):
+        path, opener = path + ".gz", gzip.open
+    with opener(path, "rt", newline="") as f:
+        return [r for r in csv.DictReader(f) if r["row"] == "episode"]
+
+
+def _float(value) -> float:
+    try:
+        return float(value)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def variant(config: dict) -> str:
+    agent = config["agent"]
+    options = [name for name in ("latent_temperature", "online_r_star") if agent.get(name)]
+    return config["method"] + "".join(f"+{o}" for o in options)
+
+
+def load(workdir: str) -> dict:
+    with open(os.path.join(workdir, "config.json")) as f:
+        config = json.load(f)
+    with open(os.path.join(workdir, "final.json")) as f:
+        final = json.load(f)
+    rows = _rows(workdir)
+    k = int(config["agent"]["num_latents"])
+    static = final.get("threshold")
+    steps = np.array([_float(r["env_steps"]) for r in rows])
+    latent = np.array([int(_float(r["latent"])) for r in rows])
+    ret = np.array([_float(r["task_return"]) for r in rows])
+    thr = np.array([_float(r.get("threshold")) if r.get("threshold") not in (None, "")
+                    else static for r in rows], dtype=float)
+    mult = np.array([_float(r.get("multiplier")) for r in rows])
+    met = ret >= thr
+    late = steps > 0.8 * steps.max()
+    return {"workdir": workdir, "variant": variant(config), "seed": int(config["seed"]),
+            "k": k, "total": float(config["total_steps"]), "final": final, "steps": steps,
+            "latent": latent, "met": met, "threshold": thr, "multiplier": mult,
+            "late_met": [float(met[late & (latent == z)].mean()) if (late & (latent == z)).any()
+                         else math.nan for z in range(k)]}
+
+
+def _ranked(group: list[dict], values_of) -> np.ndarray:
+    """``[K, BINS]``: per rank (worst latent first, by its last-20% fraction meeting the
+    threshold), the mean over seeds of the binned ``values_of(run)``."""
+    curves = []
+    for r in group:
+        order = np.argsort(np.nan_to_num(np.array(r["late_met"]), nan=-1.0), kind="stable")
+        curves.append([_binned(r, values_of(r), int(z)) for z in order])
+    return np.nanmean(np.array(curves), 0)
+
+
+RANKS = ("worst", "2nd", "3rd", "4th", "5th", "6th", "7th", "8th")
+
+
+def _binned(run: dict, values: np.ndarray, z: int) -> np.ndarray:
+    edges = np.linspace(0, run["total"], BINS + 1)
+    out = np.full(BINS, np.nan)
+    for b in range(BINS):
+        sel = (run["latent"] == z) & (run["steps"] > edges[b]) & (run["steps"] <= edges[b + 1])
+        if sel.any():
+            out[b] = np.nanmean(values[sel].astype(float))
+    return out
+
+
+def summary(runs: list[dict]) -> dict:
+    out = defaultdict(list)
+    for r in sorted(runs, key=lambda r: (r["variant"], r["seed"])):
+        f = r["final"]
+        thr = f.get("threshold")
+        stoch = f["stochastic_returns"]
+        out[r["variant"]].append({
+            "seed": r["seed"], "threshold": thr, "deterministic": f["latent_returns"],
+            "stochastic": stoch,
+            "within": int(sum(s >= thr for s in stoch)) if thr is not None else None,
+            "late_met": r["late_met"],
+            "multipliers": ([float(r["multiplier"][r["latent"] == z][-1])
+                             if np.isfinite(r["multiplier"][r["latent"] == z]).any()
+                             else None for z in range(r["k"])]),
+        })
+    return dict(out)
+
+
+def markdown(table: dict) -> str:
+    lines = ["# Training task: each latent against the threshold", "",
+             "Per variant and seed: the final threshold; each latent's final mean return in "
+             "20 stochastic episodes (the gate's kind) with its deterministic return in "
+             "brackets; how many of the K latents end within the threshold; and per latent "
+             "the fraction of its episodes in the last 20% of training that met the "
+             "threshold in force.", ""]
+    for name, seeds in table.items():
+        lines += [f"## {name}", "", "| seed | threshold | latents: stochastic (deterministic) | "
+                  "within | last-20% episodes meeting the threshold, per latent |",
+                  "|---|---|---|---|---|"]
+        for s in seeds:
+            lat = ", ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(s["stochastic"],
+                                                                 s["deterministic"],
+                                                                 strict=True))
+            met = ", ".join("–" if math.isnan(x) else f"{x:.2f}" for x in s["late_met"])
+            thr = "–" if s["threshold"] is None else f"{s['threshold']:.3f}"
+            lines.append(f"| {s['seed']} | {thr} | {lat} | {s['within']}/{len(s['stochastic'])}"
+                         f" | {met} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def figure(runs: list[dict], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    by_variant = defaultdict(list)
+    for r in runs:
+        by_variant[r["variant"]].append(r)
+    names = sorted(by_variant)
+    extra = [n for n in names if any(np.isfinite(r["multiplier"]).any() for r in by_variant[n])]
+    online = [n for n in names if "online_r_star" in n]
+    cols = len(names) + len(extra) + len(online)
+    fig, axes = plt.subplots(1, cols, figsize=(3.4 * cols, 3.0), squeeze=False)
+    axes = list(axes[0])
+    x = (np.arange(BINS) + 0.5) / BINS
+    for name in names:
+        ax = axes.pop(0)
+        group = by_variant[name]
+        for rank, curve in enumerate(_ranked(group, lambda r: r["met"])):
+            ax.plot(x, curve, label=RANKS[rank] if rank < len(RANKS) else str(rank))
+        ax.set_title(f"{name} ({len(group)} seeds)\nepisodes meeting the threshold",
+                     fontsize=8)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("training (fraction)", fontsize=8)
+    for name in extra:
+        ax = axes.pop(0)
+        group = by_variant[name]
+        for rank, curve in enumerate(_ranked(group, lambda r: r["multiplier"])):
+            ax.plot(x, curve, label=RANKS[rank] if rank < len(RANKS) else str(rank))
+        ax.set_title(f"{name}\nmultiplier λ_z, latents ranked as left", fontsize=8)
+        ax.set_xlabel("training (fraction)", fontsize=8)
+    for name in online:
+        ax = axes.pop(0)
+        for r in by_variant[name]:
+            finite = np.isfinite(r["threshold"])
+            ax.plot(r["steps"][finite] / r["total"], r["threshold"][finite], lw=0.8,
+                    label=f"s{r['seed']}")
+        ax.set_title(f"{name}\nthreshold R* − ε", fontsize=8)
+        ax.set_xlabel("training (fraction)", fontsize=8)
+    for ax in fig.axes:
+        ax.tick_params(labelsize=7)
+        ax.legend(fontsize=6)
+    fig.tight_layout()
+    os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
+    fig.savefig(path, dpi=120)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--runs", required=True, help="glob of run directories")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--figure", default=None)
+    args = parser.parse_args()
+    dirs = sorted(d for d in glob.glob(os.path.expanduser(args.runs))
+                  if os.path.exists(os.path.join(d, "final.json")))
+    if not dirs:
+        raise SystemExit(f"no finished runs match {args.runs}")
+    runs = [load(d) for d in dirs]
+    table = summary(runs)
+    os.makedirs(args.out, exist_ok=True)
+    with open(os.path.join(args.out, "training.json"), "w") as f:
+        json.dump(table, f, indent=1)
+    with open(os.path.join(args.out, "training.md"), "w") as f:
+        f.write(markdown(table))
+    if args.figure:
+        figure(runs, args.figure)
+    print(markdown(table))
+
+
+if __name__ == "__main__":
+    main()
