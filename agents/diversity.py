@@ -619,8 +619,10 @@ class DiversityAgent:
     def _check_compatible(self, state: Mapping[str, Any]) -> None:
         saved = state["config"]
         mine = self.config.to_dict()
-        diff = [f"{k}: checkpoint {saved.get(k)!r} vs agent {mine[k]!r}"
-                for k in _STRUCTURAL if saved.get(k) != mine[k]]
+        # (a field the checkpoint's config lacks was written before it existed: its default)
+        defaults = DiversityConfig().to_dict()
+        diff = [f"{k}: checkpoint {saved.get(k, defaults[k])!r} vs agent {mine[k]!r}"
+                for k in _STRUCTURAL if saved.get(k, defaults[k]) != mine[k]]
         for key, value in (("observation_size", self.observation_size),
                            ("action_size", self.action_size)):
             if state[key] != value:

@@ -247,6 +247,13 @@ def config_from_json(data: dict) -> ml_collections.ConfigDict:
     return ml_collections.ConfigDict(merged)
 
 
+def completed(saved: dict) -> dict:
+    """A saved config.json as today's code writes it: the fields added since it was saved at
+    their preset values (what ``config_from_json`` gives them), so that a run saved before a
+    new config field existed still matches a command that asks for what it was trained with."""
+    return config_to_json(config_from_json(saved))
+
+
 def load_run_config(workdir: str) -> ml_collections.ConfigDict:
     return config_from_json(common.read_run_config(workdir))
 

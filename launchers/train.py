@@ -250,7 +250,7 @@ class RunWriter:
             return
         wanted = runs.config_to_json(config)
         if fresh and os.path.exists(runs.config_path(workdir)) \
-                and common.read_run_config(workdir) != wanted:
+                and runs.completed(common.read_run_config(workdir)) != wanted:
             # another process started this directory meanwhile, with another config
             raise common.UserError(f"{workdir} was started with another config; resume it "
                                    "without --config overrides")
@@ -398,7 +398,7 @@ def run_config(workdir: str, task: str | None, method: str | None, seed: int | N
             if runs.is_finished(workdir):
                 # not retrained: the overrides must be what it was trained with
                 common.check_saved_config(workdir, saved, config, overrides)
-            elif runs.config_to_json(config) != saved:
+            elif runs.config_to_json(config) != runs.completed(saved):
                 raise common.UserError(f"{workdir} was started with another config; "
                                        "resume it without --config overrides")
     else:

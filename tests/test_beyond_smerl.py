@@ -156,3 +156,25 @@ def test_population_member_equals_standalone_with_each_option(options):
                                    equal_nan=True, rtol=2e-4, atol=2e-6)
         for a, b in zip(members[i].nets.parameters(), twin.nets.parameters(), strict=True):
             torch.testing.assert_close(a, b, rtol=2e-4, atol=2e-6)
+
+
+def test_a_run_saved_before_the_options_existed_still_resumes(tmp_path):
+    """config.json written by code without the new agent fields: the same command (with its
+    overrides) is still the same config, and the old policy still loads."""
+    import json
+
+    from launchers import common, configs, runs, train
+
+    config = configs.get_config("nav2d", "smerl")
+    config = common.apply_overrides(config, {"agent.r_sac": "-7.5", "total_steps": "600"})
+    saved = runs.config_to_json(config)
+    for key in ("lagrange", "dual_lr", "dual_window", "latent_temperature", "online_r_star",
+                "r_star_window"):
+        del saved["agent"][key]
+    wd = tmp_path / "smerl-s0"
+    wd.mkdir()
+    (wd / "config.json").write_text(json.dumps(saved))
+    again = train.run_config(str(wd), "nav2d", "smerl", 0,
+                             {"agent.r_sac": "-7.5", "total_steps": "600"})
+    assert runs.config_to_json(again) == runs.completed(saved)
+    assert not again.agent.lagrange
