@@ -308,10 +308,8 @@ def evaluate_level(
     best = int(np.argmax(means))
     selected = latent_ids[best]
     # Reporting: fresh episodes (seeds from the report phase) of the selected latent.
-    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
-                 for e in range(n_report)]
-    rep_returns, rep_lengths = run_episodes(cache, level, policy, [selected] * n_report,
-                                         rep_seeds, max_batch)
+    rep_seeds, rep_returns, rep_lengths = _report(cache, level, level_index, policy, selected,
+                                                  n_report, seed, max_batch)
     return {
         "level": float(level),
         "latents": latent_ids,
@@ -324,6 +322,15 @@ def evaluate_level(
         "reported_return": float(rep_returns.mean()),
         "env_steps": int(sel_lengths.sum() + rep_lengths.sum()),
     }
+
+
+def _report(cache, level, level_index, policy, selected, n_report, seed, max_batch):
+    """The reporting phase: ``n_report`` fresh episodes (report-phase seeds) of the selected
+    latent; ``(seeds, returns, lengths)``."""
+    seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e) for e in range(n_report)]
+    returns, lengths = run_episodes(cache, level, policy, [selected] * n_report, seeds,
+                                    max_batch)
+    return seeds, returns, lengths
 
 
 def evaluate_level_budgeted(
@@ -363,10 +370,8 @@ def evaluate_level_budgeted(
 
     chosen = select_with_budget(selection, budget, latent_ids, run, ucb_c=ucb_c)
     selected = chosen["selected_latent"]
-    rep_seeds = [episode_seed(seed, level_index, REPORT_PHASE, selected, e)
-                 for e in range(n_report)]
-    rep_returns, rep_lengths = run_episodes(cache, level, policy, [selected] * n_report,
-                                            rep_seeds, max_batch)
+    rep_seeds, rep_returns, rep_lengths = _report(cache, level, level_index, policy, selected,
+                                                  n_report, seed, max_batch)
     return {
         "level": float(level),
         "latents": latent_ids,
