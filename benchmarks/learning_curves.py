@@ -133,7 +133,8 @@ def main() -> None:
             ax.plot(x, np.nanmean(ys, 0), color=color, label=f"{variant} ({seeds})")
             ax.fill_between(x, np.nanmin(ys, 0), np.nanmax(ys, 0), color=color, alpha=0.2)
             tail = tails.get(task, 2000)
-            finals = [c[c[:, 0] > last - tail, 1].mean() for c in curves]
+            # (runs longer than the shortest are cut at its end, here as in the figure)
+            finals = [c[(c[:, 0] > last - tail) & (c[:, 0] <= last), 1].mean() for c in curves]
             print(f"{task} {variant}: mean return over the last {tail} env steps per seed "
                   f"{np.round(finals, 2).tolist()}, mean {np.mean(finals):.2f}")
         if task in references:
