@@ -17,7 +17,10 @@ Reads each run's config.json, final.json and metrics.csv(.gz) (episode rows) and
   averaged over seeds.
 
 The evaluation side (the barrier, per perturbation, with bootstrap CIs) is the report's:
-``python -m launchers.report --runs=... --out=...``.
+``python -m launchers.report --runs=... --out=...``. With ``--against smerl`` this script also
+writes ``against_smerl.md``: per evaluated condition, each variant's probability of improvement
+over plain SMERL (rliable, stratified bootstrap 95% CI over the runs within each level, the
+report's normalised scores), P(variant > SMERL) = 1 - P(SMERL > variant).
 """
 
 from __future__ import annotations
@@ -192,11 +195,45 @@ def figure(runs: list[dict], path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
+def against(dirs: list[str], baseline: str, reps: int) -> str:
+    """Markdown: P(variant > the baseline group) per condition (see the module docstring)."""
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from launchers import report as launcher_report
+    from smerl_dmc import report
+
+    runs = [launcher_report.load_run(d) for d in dirs]
+    task = runs[0]["task"]
+    conditions = sorted({c for r in runs for c in r["evals"]})
+    lines = ["# Each variant against plain SMERL: probability of improvement", "",
+             "P(variant > SMERL) over runs × levels of the reported return (normalised per "
+             "level as in the report), rliable's stratified bootstrap 95% CI "
+             f"({reps} resamples); 0.5 = no difference.", "",
+             "| condition | variant | P(variant > SMERL) [95% CI] |", "|---|---|---|"]
+    for condition in conditions:
+        agg = report.aggregate(runs, task, condition)
+        plain = [g for g in agg if agg[g]["method"] == baseline
+                 and not any(agg[g]["identity"].get(k) for k in agg[g]["identity"])]
+        if len(plain) != 1:
+            raise SystemExit(f"no single plain {baseline} group among {list(agg)}")
+        for g in agg:
+            agg[g]["featured"] = g == plain[0]
+        stats = report.rliable_statistics(agg, reps=reps)
+        for (_, other), (point, lo, hi) in stats["poi"].items():
+            lines.append(f"| {condition} | {agg[other]['label']} | {1 - point:.3f} "
+                         f"[{1 - hi:.3f}, {1 - lo:.3f}] |")
+    return "\n".join(lines) + "\n"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--runs", required=True, help="glob of run directories")
     parser.add_argument("--out", required=True)
     parser.add_argument("--figure", default=None)
+    parser.add_argument("--against", default=None,
+                        help="a method: each variant's probability of improvement over it")
+    parser.add_argument("--reps", type=int, default=2000)
     args = parser.parse_args()
     dirs = sorted(d for d in glob.glob(os.path.expanduser(args.runs))
                   if os.path.exists(os.path.join(d, "final.json")))
@@ -212,6 +249,11 @@ def main() -> None:
     if args.figure:
         figure(runs, args.figure)
     print(markdown(table))
+    if args.against:
+        text = against(dirs, args.against, args.reps)
+        with open(os.path.join(args.out, f"against_{args.against}.md"), "w") as f:
+            f.write(text)
+        print(text)
 
 
 if __name__ == "__main__":
