@@ -37,7 +37,12 @@ class CheckpointError(RuntimeError):
 
 def _encode(obj: Any) -> Any:
     if isinstance(obj, torch.Tensor):
-        return obj.detach().cpu()
+        t = obj.detach().cpu()
+        # torch.save writes a tensor's whole storage: a view into a larger one (a population
+        # member's parameters are views of the stacked tensors) is saved on its own
+        if t.untyped_storage().nbytes() != t.numel() * t.element_size():
+            t = t.clone()
+        return t
     if isinstance(obj, np.ndarray):
         arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # keeps 0-d arrays 0-d
         if arr.dtype == object:

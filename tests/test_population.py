@@ -204,3 +204,21 @@ def test_incompatible_members_are_refused():
     with pytest.raises(ValueError, match="twice"):
         a = _agent("smerl", 0, steps=0)
         Population([a, a])
+
+
+def test_a_members_checkpoint_holds_its_own_numbers_only(tmp_path):
+    """Members' parameters are views of the stacked tensors; their saved policy is the size of
+    a standalone agent's (torch.save would write the whole stack of a view)."""
+    import os
+
+    from smerl_dmc import checkpoint
+
+    members, twins = _twins(("smerl", "sac_k", "diayn", "sac_diayn"), steps=0)
+    Population(members)
+    checkpoint.save(tmp_path / "member.pt", members[1].policy_state_dict())
+    checkpoint.save(tmp_path / "twin.pt", twins[1].policy_state_dict())
+    member, twin = (os.path.getsize(tmp_path / n) for n in ("member.pt", "twin.pt"))
+    assert abs(member - twin) < 0.02 * twin, (member, twin)
+    state = checkpoint.load(tmp_path / "member.pt")
+    for k, v in state["policy"].items():
+        torch.testing.assert_close(v, twins[1].policy_net.state_dict()[k], rtol=0, atol=0)
