@@ -39,6 +39,22 @@ def _same_policy(a, b):
             assert torch.equal(pa[net][k], pb[net][k]), (a, b, net, k)
 
 
+def _kill_after_checkpoint(members, index, steps, monkeypatch):
+    """Trains the population until member ``index`` has written its checkpoint at ``steps``,
+    then interrupts it there (as a kill would, before the other members' checkpoints)."""
+    real = train.RunWriter.at_stop
+
+    def at_stop(self):
+        real(self)
+        if self.loop.env_steps == steps and self.workdir == members[index]["workdir"]:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(train.RunWriter, "at_stop", at_stop)
+    with pytest.raises(KeyboardInterrupt):
+        _train(members)
+    monkeypatch.setattr(train.RunWriter, "at_stop", real)
+
+
 @pytest.fixture(scope="module")
 def reference(tmp_path_factory):
     root = tmp_path_factory.mktemp("pop_ref")
@@ -69,17 +85,7 @@ def test_killed_population_resumes_exactly(reference, tmp_path, monkeypatch):
     one's policies, bit for bit."""
     _, ref_members, _ = reference
     members = _members(tmp_path)
-    real = train.RunWriter.at_stop
-
-    def at_stop(self):
-        real(self)
-        if self.loop.env_steps == 400 and self.workdir == members[0]["workdir"]:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train.RunWriter, "at_stop", at_stop)
-    with pytest.raises(KeyboardInterrupt):
-        _train(members)
-    monkeypatch.setattr(train.RunWriter, "at_stop", real)
+    _kill_after_checkpoint(members, 0, 400, monkeypatch)
     steps = [checkpoint.load(runs.latest_checkpoint(m["workdir"]))["loop"]["counters"]
              ["env_steps"] for m in members]
     assert steps == [400, 200, 200]
@@ -93,17 +99,7 @@ def test_member_checkpoint_continues_standalone(reference, tmp_path, monkeypatch
     close to (float tolerance, not bitwise: other kernels) the population's own result."""
     _, ref_members, _ = reference
     members = _members(tmp_path, members=MEMBERS[:2])
-    real = train.RunWriter.at_stop
-
-    def at_stop(self):
-        real(self)
-        if self.loop.env_steps == 400 and self.workdir == members[1]["workdir"]:
-            raise KeyboardInterrupt
-
-    monkeypatch.setattr(train.RunWriter, "at_stop", at_stop)
-    with pytest.raises(KeyboardInterrupt):
-        _train(members)
-    monkeypatch.setattr(train.RunWriter, "at_stop", real)
+    _kill_after_checkpoint(members, 1, 400, monkeypatch)
     wd = members[1]["workdir"]
     final = train.train(runs.load_run_config(wd), wd, resume=True, progress=False)
     assert final["env_steps"] == 600
