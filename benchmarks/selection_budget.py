@@ -296,8 +296,9 @@ def main() -> int:
                   f"{len(result['levels'])} levels, {result['env_steps']} env steps, "
                   f"{result['seconds']:.0f}s ({done}/{len(todo)}, "
                   f"{time.perf_counter() - t0:.0f}s)", file=sys.stderr, flush=True)
+    conditions = args.conditions.split(",")  # any task's conditions, in the order given
     jobs.sort(key=lambda j: (RUNS.index(j["run"]) if j["run"] in RUNS else 99, j["run"],
-                             CONDITIONS.index(j["condition"])))
+                             conditions.index(j["condition"])))
     summary = summarise(jobs)
     matches = [lv["matches_committed"] for j in jobs for lv in j["levels"]]
     wall = time.perf_counter() - t0
