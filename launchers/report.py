@@ -2,13 +2,15 @@
 
     python -m launchers.report --runs='runs/nav2d/*' --out=runs/nav2d/report
 
-``--runs`` takes run directories and/or globs, comma separated. Writes ``report.md`` (robustness
-tables with bootstrap CIs, SMERL's per-latent tables), ``robustness_*.png`` (Figure 5),
-``latents_*.md`` (Tables 4-9), ``suboptimality_*.png`` (Figure 8), ``sensitivity_*.png``
-(Figures 6-7, when runs vary α or ε) and ``paths_*.png`` (latent paths from recordings); per
-evaluation condition, level-means, ranks and rliable's IQM and probability of improvement in
-``report.md`` and ``aggregate_*.json``. Runs are grouped by task, method and the config values
-that differ between them; only seeds are averaged (``--bootstrap_reps``: rliable's resamples).
+``--runs`` takes run directories and/or globs, comma separated; ``--conditions`` (comma separated)
+keeps only those evaluation conditions of the runs (default: every one they hold). Writes
+``report.md`` (robustness tables with bootstrap CIs, SMERL's per-latent tables),
+``robustness_*.png`` (Figure 5), ``latents_*.md`` (Tables 4-9), ``suboptimality_*.png``
+(Figure 8), ``sensitivity_*.png`` (Figures 6-7, when runs vary α or ε) and ``paths_*.png``
+(latent paths from recordings); per evaluation condition, level-means, ranks and rliable's IQM
+and probability of improvement in ``report.md`` and ``aggregate_*.json``. Runs are grouped by
+task, method and the config values that differ between them; only seeds are averaged
+(``--bootstrap_reps``: rliable's resamples).
 
 smerl_dmc.report draws what the run records say; ``load_run`` adds how each run is shown: its
 method's label, style and order (launchers/methods.py), each condition's level axis label
@@ -93,7 +95,9 @@ def check_run_files(workdir: str) -> None:
             raise common.UserError(f"{path} is not an evaluation (a JSON object); {advice}")
 
 
-def make(run_dirs, out: str, *, reps: int = 2000) -> dict:
+def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
+    """Loads the runs and writes the report; ``conditions`` (names) restricts it to those
+    evaluation conditions, each of which some run must hold."""
     if reps < 1:
         raise common.UserError(f"--bootstrap_reps={reps} is out of range (at least 1)")
     if os.path.exists(out) and not os.path.isdir(out):
@@ -103,6 +107,15 @@ def make(run_dirs, out: str, *, reps: int = 2000) -> dict:
         common.read_run_config(d)  # refuses foreign directories with one clear line
         check_run_files(d)
         records.append(load_run(d))
+    if conditions:
+        held = {c for r in records for c in r["evals"]}
+        missing = [c for c in conditions if c not in held]
+        if missing:
+            raise common.UserError(f"--conditions: no run was evaluated on {', '.join(missing)}"
+                                   f"; the runs hold {', '.join(sorted(held)) or 'none'}")
+        for r in records:
+            r["evals"] = {c: e for c, e in r["evals"].items() if c in conditions}
+            r["xlabels"] = {c: x for c, x in r["xlabels"].items() if c in conditions}
     if not any(r["evals"] for r in records):
         raise common.UserError("none of the runs has been evaluated (no eval/*.json); "
                                "run launchers.evaluate first")
@@ -120,13 +133,16 @@ def define_flags() -> None:
     flags.DEFINE_list("runs", None, "run directories or globs (comma separated)")
     flags.DEFINE_string("out", None, "output directory")
     flags.DEFINE_integer("bootstrap_reps", 2000, "bootstrap resamples of each rliable estimate")
+    flags.DEFINE_list("conditions", None, "evaluation conditions to report (default: all the "
+                      "runs hold)")
 
 
 def main(argv):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.runs or not FLAGS.out:
         raise common.UserError("--runs and --out are required")
-    make(expand_runs(FLAGS.runs), FLAGS.out, reps=FLAGS.bootstrap_reps)
+    make(expand_runs(FLAGS.runs), FLAGS.out, reps=FLAGS.bootstrap_reps,
+         conditions=FLAGS.conditions)
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ import os
 import numpy as np
 import pytest
 
-from launchers import configs, methods
+from launchers import common, configs, methods
 from launchers import report as launchers_report
 from smerl_dmc import report
 
@@ -426,3 +426,30 @@ def test_records_say_how_runs_are_shown_and_the_report_defaults_without_them(tmp
     assert [(g, a["label"]) for g, a in agg.items()] == [("sac", "M1"), ("smerl", "M0")]
     written = report.make_report(raw, str(tmp_path / "out"), reps=20)
     assert written["png"]
+
+
+def test_conditions_flag_keeps_only_the_named_conditions(tmp_path):
+    """launchers.report --conditions reports those conditions of the runs and no other; a name
+    no run holds is refused in one line that lists what the runs hold."""
+    root = tmp_path / "runs"
+    dirs = []
+    for seed in (0, 1):
+        wd = write_run(root, f"cheetah-smerl-s{seed}", task="cheetah_goal", method="smerl",
+                       seed=seed, reported=[1.0, 2.0, 3.0], select_means=[[0.0] * 5] * 3,
+                       perturbation="obstacle", config={"format": "smerl_dmc.run/1"})
+        with open(os.path.join(wd, "eval", "obstacle.json")) as f:
+            ev = json.load(f)
+        with open(os.path.join(wd, "eval", "motor.json"), "w") as f:
+            json.dump(ev, f)
+        dirs.append(wd)
+    out = tmp_path / "out"
+    written = launchers_report.make(dirs, str(out), reps=20, conditions=["obstacle"])
+    names = {os.path.basename(p) for p in written["png"]}
+    assert "robustness_cheetah_goal_obstacle.png" in names
+    assert not {n for n in names if "motor" in n}
+    text = open(out / "report.md").read()
+    assert "obstacle" in text and "motor" not in text
+    with pytest.raises(common.UserError, match="no run was evaluated on force_pulse; the runs "
+                                               "hold motor, obstacle"):
+        launchers_report.make(dirs, str(tmp_path / "out2"), reps=20,
+                              conditions=["force_pulse"])
