@@ -52,6 +52,8 @@ ORACLE_EPISODES = 20  # report-phase episodes per latent behind the regret's ora
 CHUNK = 8             # episodes of one latent per batch beyond the default protocol's
 NOISE_OFFSET = 1_000_000
 TOL = 1e-3            # returns closer than this count as equal (optimal, win, loss)
+BOOT_REPS = 10_000    # resamples of the paired bootstrap of regret differences
+BOOT_SEED = 0
 METHOD_NAMES = {"smerl": "SMERL", "sac_diayn": "SAC+DIAYN"}
 
 
@@ -153,24 +155,46 @@ def evaluate_job(runs_root: str, run: str, condition: str) -> dict:
             "seconds": seconds}
 
 
+def paired_ci(diffs: list[float], strata: list[int]) -> list[float]:
+    """95% percentile CI of the mean of per-level paired differences: levels are resampled with
+    replacement within each stratum (one run's one condition), BOOT_REPS times."""
+    diffs, strata = np.asarray(diffs, float), np.asarray(strata)
+    rng = np.random.default_rng(BOOT_SEED)
+    groups = [np.flatnonzero(strata == g) for g in np.unique(strata)]
+    total = np.zeros(BOOT_REPS)
+    for idx in groups:
+        pick = rng.integers(0, len(idx), size=(BOOT_REPS, len(idx)))
+        total += diffs[idx][pick].sum(axis=1)
+    means = total / len(diffs)
+    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
+
+
 def summarise(jobs: list[dict]) -> dict:
     """Per mode, method, strategy and budget: reported return, regret, share of levels with no
     regret, and against exhaustive at the same budget: mean reported difference, levels won and
-    lost (oracle value better / worse by more than TOL)."""
+    lost (oracle value better / worse by more than TOL), and the mean regret difference with a
+    paired bootstrap CI over levels (``paired_ci``; for exhaustive itself, the difference to the
+    protocol's B = 25)."""
     out = {}
     for mode in MODES:
         for method in METHOD_NAMES:
             items = [lv[mode] for j in jobs if j["method"] == method for lv in j["levels"]]
+            strata = [i for i, j in enumerate(jobs) if j["method"] == method
+                      for _ in j["levels"]]
             if not items:
                 continue
             for strategy in STRATEGIES:
                 for budget in BUDGETS:
                     key = f"{strategy}-{budget}"
+                    base = (f"exhaustive-{max(BUDGETS)}" if strategy == "exhaustive"
+                            else f"exhaustive-{budget}")
                     rep, reg, opt, diff, won, lost, spent = [], [], [], [], 0, 0, []
+                    reg_diff = []
                     for it in items:
                         z = it["choices"][key]["selected"]
                         zx = it["choices"][f"exhaustive-{budget}"]["selected"]
                         v = it["oracle_means"]
+                        reg_diff.append(v[it["choices"][base]["selected"]] - v[z])
                         rep.append(it["reported_means"][z])
                         reg.append(max(v) - v[z])
                         opt.append(reg[-1] <= TOL)
@@ -187,6 +211,9 @@ def summarise(jobs: list[dict]) -> dict:
                         "reported_minus_exhaustive": float(np.mean(diff)),
                         "won_vs_exhaustive": int(won), "lost_vs_exhaustive": int(lost),
                         "mean_spent": float(np.mean(spent)),
+                        "regret_minus_baseline": {
+                            "baseline": base, "mean": float(np.mean(reg_diff)),
+                            "ci95": paired_ci(reg_diff, strata)},
                     }
     return out
 
@@ -217,6 +244,28 @@ def table(summary: dict) -> str:
                     lines.append(f"| {name} | {strategy} | " + " | ".join(cells)
                                  + " | " + " / ".join(reps) + " |")
         lines.append("")
+    lines += ["### Regret differences with 95% CIs", "",
+              "Mean over levels of `regret(strategy) − regret(baseline)` (negative: the strategy "
+              "chose better latents), with a paired bootstrap 95% CI (levels resampled within "
+              f"each run and condition, {BOOT_REPS} resamples). Baseline: exhaustive at the same "
+              f"budget for halving and UCB; the protocol (exhaustive at B = {max(BUDGETS)}) for "
+              "exhaustive.", "",
+              "| mode | method | strategy | " + " | ".join(f"B={b}" for b in BUDGETS) + " |",
+              "|---|---|---|" + "---|" * len(BUDGETS)]
+    for mode in MODES:
+        for method, name in METHOD_NAMES.items():
+            for strategy in STRATEGIES:
+                cells = []
+                for b in BUDGETS:
+                    s = summary.get(f"{mode}/{method}/{strategy}-{b}")
+                    d = s and s.get("regret_minus_baseline")
+                    if not d or d["baseline"] == f"{strategy}-{b}":
+                        cells.append("—")
+                        continue
+                    cells.append(f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]")
+                if any(c != "—" for c in cells):
+                    lines.append(f"| {mode} | {name} | {strategy} | " + " | ".join(cells) + " |")
+    lines.append("")
     return "\n".join(lines)
 
 
@@ -273,6 +322,18 @@ def figure(summary: dict, path: str) -> None:
     fig.savefig(path, dpi=110)
 
 
+def write(record: dict, out: str, figure_path: str) -> None:
+    """selection_budget.json, table.md (tables and losses) and the figure; prints the tables."""
+    os.makedirs(out, exist_ok=True)
+    with open(os.path.join(out, "selection_budget.json"), "w") as f:
+        json.dump(record, f, indent=None, separators=(",", ":"))
+        f.write("\n")
+    with open(os.path.join(out, "table.md"), "w") as f:
+        f.write(table(record["summary"]) + "\n" + losses(record["jobs"]))
+    figure(record["summary"], figure_path)
+    print(table(record["summary"]))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs_root", default="results/nav2d_paper")
@@ -281,8 +342,18 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--runs", default=",".join(RUNS))
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--from_json", default=None,
+                        help="a selection_budget.json written before: summarise its episodes "
+                             "again (tables, CIs, figure) into --out and --figure, rolling "
+                             "nothing out")
     args = parser.parse_args()
     os.environ.setdefault("MUJOCO_GL", "disable")
+    if args.from_json:
+        with open(args.from_json) as f:
+            record = json.load(f)
+        record["summary"] = summarise(record["jobs"])
+        write(record, args.out, args.figure)
+        return 0
     t0 = time.perf_counter()
     todo = [(r, c) for r in args.runs.split(",") for c in args.conditions.split(",")]
     jobs = []
@@ -302,7 +373,6 @@ def main() -> int:
     summary = summarise(jobs)
     matches = [lv["matches_committed"] for j in jobs for lv in j["levels"]]
     wall = time.perf_counter() - t0
-    os.makedirs(args.out, exist_ok=True)
     record = {
         "grid": {"runs": [r for r, _ in todo[::len(args.conditions.split(","))]],
                  "conditions": args.conditions.split(","), "strategies": STRATEGIES,
@@ -314,13 +384,7 @@ def main() -> int:
         "wall_seconds": wall,
         "env_steps": int(sum(j["env_steps"] for j in jobs)),
     }
-    with open(os.path.join(args.out, "selection_budget.json"), "w") as f:
-        json.dump(record, f, indent=None, separators=(",", ":"))
-        f.write("\n")
-    with open(os.path.join(args.out, "table.md"), "w") as f:
-        f.write(table(summary) + "\n" + losses(jobs))
-    figure(summary, args.figure)
-    print(table(summary))
+    write(record, args.out, args.figure)
     print(f"exhaustive B=25 = committed eval files at {sum(matches)}/{len(matches)} levels; "
           f"{record['env_steps']} env steps, wall {wall:.0f}s", file=sys.stderr)
     return 0
