@@ -293,7 +293,7 @@ def losses(jobs: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def figure(summary: dict, path: str) -> None:
+def figure(summary: dict, path: str, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -315,8 +315,7 @@ def figure(summary: dict, path: str) -> None:
             if c == 0:
                 ax.set_ylabel("mean regret (return)")
     axes[0][0].legend()
-    fig.suptitle("nav2d paper-budget runs: selection regret against budget "
-                 "(3 seeds × 5 conditions × all levels)", fontsize=10)
+    fig.suptitle(title, fontsize=10)
     fig.tight_layout()
     os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
     fig.savefig(path, dpi=110)
@@ -330,7 +329,11 @@ def write(record: dict, out: str, figure_path: str) -> None:
         f.write("\n")
     with open(os.path.join(out, "table.md"), "w") as f:
         f.write(table(record["summary"]) + "\n" + losses(record["jobs"]))
-    figure(record["summary"], figure_path)
+    grid = record["grid"]
+    figure(record["summary"], figure_path,
+           f"{os.path.basename(os.path.normpath(grid['runs_root']))}: selection regret against "
+           f"budget ({len(grid['runs'])} runs × {len(grid['conditions'])} conditions × all "
+           "levels)")
     print(table(record["summary"]))
 
 
@@ -352,6 +355,7 @@ def main() -> int:
         with open(args.from_json) as f:
             record = json.load(f)
         record["summary"] = summarise(record["jobs"])
+        record["grid"].setdefault("runs_root", args.runs_root)  # (files written before it was)
         write(record, args.out, args.figure)
         return 0
     t0 = time.perf_counter()
@@ -374,7 +378,8 @@ def main() -> int:
     matches = [lv["matches_committed"] for j in jobs for lv in j["levels"]]
     wall = time.perf_counter() - t0
     record = {
-        "grid": {"runs": [r for r, _ in todo[::len(args.conditions.split(","))]],
+        "grid": {"runs_root": args.runs_root,
+                 "runs": [r for r, _ in todo[::len(args.conditions.split(","))]],
                  "conditions": args.conditions.split(","), "strategies": STRATEGIES,
                  "budgets": BUDGETS, "ucb_c": UCB_C, "modes": MODES, "n_select": N_SELECT,
                  "n_report": N_REPORT, "oracle_episodes": ORACLE_EPISODES, "tol": TOL},
