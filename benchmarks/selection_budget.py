@@ -155,26 +155,14 @@ def evaluate_job(runs_root: str, run: str, condition: str) -> dict:
             "seconds": seconds}
 
 
-def paired_ci(diffs: list[float], strata: list[int]) -> list[float]:
-    """95% percentile CI of the mean of per-level paired differences: levels are resampled with
-    replacement within each stratum (one run's one condition), BOOT_REPS times."""
-    diffs, strata = np.asarray(diffs, float), np.asarray(strata)
-    rng = np.random.default_rng(BOOT_SEED)
-    groups = [np.flatnonzero(strata == g) for g in np.unique(strata)]
-    total = np.zeros(BOOT_REPS)
-    for idx in groups:
-        pick = rng.integers(0, len(idx), size=(BOOT_REPS, len(idx)))
-        total += diffs[idx][pick].sum(axis=1)
-    means = total / len(diffs)
-    return [float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))]
-
-
 def summarise(jobs: list[dict]) -> dict:
     """Per mode, method, strategy and budget: reported return, regret, share of levels with no
     regret, and against exhaustive at the same budget: mean reported difference, levels won and
     lost (oracle value better / worse by more than TOL), and the mean regret difference with a
-    paired bootstrap CI over levels (``paired_ci``; for exhaustive itself, the difference to the
-    protocol's B = 25)."""
+    paired bootstrap CI over levels (``report.bootstrap_ci``, levels resampled within each job:
+    one run's one condition; for exhaustive itself, the difference to the protocol's B = 25)."""
+    from smerl_dmc import report
+
     out = {}
     for mode in MODES:
         for method in METHOD_NAMES:
@@ -213,7 +201,8 @@ def summarise(jobs: list[dict]) -> dict:
                         "mean_spent": float(np.mean(spent)),
                         "regret_minus_baseline": {
                             "baseline": base, "mean": float(np.mean(reg_diff)),
-                            "ci95": paired_ci(reg_diff, strata)},
+                            "ci95": list(report.bootstrap_ci(
+                                reg_diff, n_boot=BOOT_REPS, seed=BOOT_SEED, strata=strata))},
                     }
     return out
 
@@ -378,9 +367,8 @@ def main() -> int:
     matches = [lv["matches_committed"] for j in jobs for lv in j["levels"]]
     wall = time.perf_counter() - t0
     record = {
-        "grid": {"runs_root": args.runs_root,
-                 "runs": [r for r, _ in todo[::len(args.conditions.split(","))]],
-                 "conditions": args.conditions.split(","), "strategies": STRATEGIES,
+        "grid": {"runs_root": args.runs_root, "runs": [r for r, _ in todo[::len(conditions)]],
+                 "conditions": conditions, "strategies": STRATEGIES,
                  "budgets": BUDGETS, "ucb_c": UCB_C, "modes": MODES, "n_select": N_SELECT,
                  "n_report": N_REPORT, "oracle_episodes": ORACLE_EPISODES, "tol": TOL},
         "committed_exhaustive_25_matches": {"levels": len(matches), "equal": int(sum(matches))},

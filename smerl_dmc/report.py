@@ -191,13 +191,23 @@ def _method_order(record: dict) -> float:
 
 
 def bootstrap_ci(values: Sequence[float], *, n_boot: int = 2000, level: float = 0.95,
-                 seed: int = 0) -> tuple[float, float]:
-    """Percentile bootstrap CI of the mean (resampling the values, e.g. seeds)."""
+                 seed: int = 0, strata: Sequence | None = None) -> tuple[float, float]:
+    """Percentile bootstrap CI of the mean (resampling the values, e.g. seeds). With ``strata``
+    (one label per value), values are resampled within each stratum, in sorted label order,
+    so every resample keeps each stratum's size."""
     v = np.asarray(values, dtype=float)
     if len(v) == 1:
         return float(v[0]), float(v[0])
     rng = np.random.default_rng(seed)
-    means = v[rng.integers(0, len(v), size=(n_boot, len(v)))].mean(axis=1)
+    if strata is None:
+        means = v[rng.integers(0, len(v), size=(n_boot, len(v)))].mean(axis=1)
+    else:
+        labels = np.asarray(strata)
+        total = np.zeros(n_boot)
+        for g in np.unique(labels):
+            idx = np.flatnonzero(labels == g)
+            total += v[idx][rng.integers(0, len(idx), size=(n_boot, len(idx)))].sum(axis=1)
+        means = total / len(v)
     lo, hi = np.quantile(means, [(1 - level) / 2, 1 - (1 - level) / 2])
     return float(lo), float(hi)
 

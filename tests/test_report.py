@@ -453,3 +453,12 @@ def test_conditions_flag_keeps_only_the_named_conditions(tmp_path):
                                                "hold motor, obstacle"):
         launchers_report.make(dirs, str(tmp_path / "out2"), reps=20,
                               conditions=["force_pulse"])
+
+
+def test_stratified_bootstrap_keeps_each_stratum_whole():
+    """With strata, every resample keeps each stratum's size: two constant strata of equal size
+    give a CI of exactly their mean; resampled as one pool, the same values spread."""
+    values, strata = [0.0, 0.0, 10.0, 10.0], [0, 0, 1, 1]
+    assert report.bootstrap_ci(values, strata=strata) == (5.0, 5.0)
+    lo, hi = report.bootstrap_ci(values)
+    assert lo < 5.0 < hi
