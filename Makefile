@@ -8,6 +8,8 @@ STAMP  := $(VENV)/.installed
 # Headless: nothing in tests renders; the demo's recordings don't render either (rerun primitives).
 export MUJOCO_GL ?= disable
 export PYTHONHASHSEED = 0
+# Test processes (pytest-xdist): one per CPU by default; TEST_WORKERS=0 runs in this process.
+TEST_WORKERS ?= auto
 
 .PHONY: demo test test-slow test-all lint bench clean
 
@@ -23,11 +25,11 @@ demo: $(STAMP)
 
 ## make test: set up, then the default test suite (fast; slow learning checks excluded)
 test: $(STAMP)
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -m "not slow" -n $(TEST_WORKERS)
 
 ## make test-slow: the slow learning checks only (CI runs them too)
 test-slow: $(STAMP)
-	$(PY) -m pytest -q -m slow
+	$(PY) -m pytest -q -m slow -n $(TEST_WORKERS)
 
 test-all: test test-slow
 

@@ -26,7 +26,7 @@ setup(
         "gymnasium>=1.0",
     ],
     extras_require={
-        "test": ["pytest>=8", "ruff>=0.6", "shimmy>=2.0", "imageio>=2.30",
+        "test": ["pytest>=8", "pytest-xdist>=3.5", "ruff>=0.6", "shimmy>=2.0", "imageio>=2.30",
                  "stable-baselines3>=2.3"],
         "bench": ["shimmy>=2.0", "imageio>=2.30", "stable-baselines3>=2.3"],
         "ray": ["ray[default]>=2.40"],
