@@ -443,6 +443,9 @@ class DiversityAgent:
                 stats = torch.stack([(log_q + self._log_k).sum(),
                                      (logits.argmax(-1) == z).float().mean()]).tolist()
             summary["intrinsic_return"], summary["episode_discriminator_accuracy"] = stats
+        if self.config.latent_temperature:  # the episode's latent's own coefficient
+            summary["latent_temperature"] = float(self.log_temperature.detach()[self._latent]
+                                                  .exp())
         self.num_episodes += 1
         self._update_constraint(self._latent, task_return, summary)
         self.last_episode = summary

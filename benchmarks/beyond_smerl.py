@@ -12,9 +12,10 @@ Reads each run's config.json, final.json and metrics.csv(.gz) (episode rows) and
   its last 20% of episodes that met the threshold (task return >= the threshold in force);
 - the figure: per variant, the fraction of episodes meeting the threshold per latent over
   training (10 bins), and for SMERL-Lagrange each latent's multiplier λ_z, and for the online R*
-  each seed's threshold over training. Latent indices mean nothing across seeds, so each seed's
-  latents are ranked by their last-20% fraction (worst first) and the k-th ranked latents are
-  averaged over seeds.
+  each seed's threshold over training, and for runs that log it (episode rows'
+  ``latent_temperature``) each latent's temperature. Latent indices mean nothing across seeds,
+  so each seed's latents are ranked by their last-20% fraction (worst first) and the k-th
+  ranked latents are averaged over seeds.
 
 The evaluation side (the barrier, per perturbation, with bootstrap CIs) is the report's:
 ``python -m launchers.report --runs=... --out=...``. With ``--against smerl`` this script also
@@ -75,11 +76,13 @@ def load(workdir: str) -> dict:
     thr = np.array([_float(r.get("threshold")) if r.get("threshold") not in (None, "")
                     else static for r in rows], dtype=float)
     mult = np.array([_float(r.get("multiplier")) for r in rows])
+    temp = np.array([_float(r.get("latent_temperature")) for r in rows])
     met = ret >= thr
     late = steps > 0.8 * steps.max()
     return {"workdir": workdir, "variant": variant(config), "seed": int(config["seed"]),
             "k": k, "total": float(config["total_steps"]), "final": final, "steps": steps,
             "latent": latent, "met": met, "threshold": thr, "multiplier": mult,
+            "temperature": temp,
             "late_met": [float(met[late & (latent == z)].mean()) if (late & (latent == z)).any()
                          else math.nan for z in range(k)]}
 
@@ -107,6 +110,15 @@ def _binned(run: dict, values: np.ndarray, z: int) -> np.ndarray:
     return out
 
 
+def _last_per_latent(run: dict, key: str) -> list:
+    """Each latent's last finite ``run[key]`` (None where it has none)."""
+    out = []
+    for z in range(run["k"]):
+        values = run[key][(run["latent"] == z) & np.isfinite(run[key])]
+        out.append(float(values[-1]) if len(values) else None)
+    return out
+
+
 def summary(runs: list[dict]) -> dict:
     out = defaultdict(list)
     for r in sorted(runs, key=lambda r: (r["variant"], r["seed"])):
@@ -121,6 +133,7 @@ def summary(runs: list[dict]) -> dict:
             "multipliers": ([float(r["multiplier"][r["latent"] == z][-1])
                              if np.isfinite(r["multiplier"][r["latent"] == z]).any()
                              else None for z in range(r["k"])]),
+            "temperatures": _last_per_latent(r, "temperature"),
         })
     return dict(out)
 
@@ -133,17 +146,23 @@ def markdown(table: dict) -> str:
              "the fraction of its episodes in the last 20% of training that met the "
              "threshold in force.", ""]
     for name, seeds in table.items():
+        tempered = any(t is not None for s in seeds for t in s["temperatures"])
         lines += [f"## {name}", "", "| seed | threshold | latents: stochastic (deterministic) | "
-                  "within | last-20% episodes meeting the threshold, per latent |",
-                  "|---|---|---|---|---|"]
+                  "within | last-20% episodes meeting the threshold, per latent |"
+                  + (" last temperature, per latent |" if tempered else ""),
+                  "|---|---|---|---|---|" + ("---|" if tempered else "")]
         for s in seeds:
+            temps = ""
+            if tempered:
+                temps = " " + ", ".join("–" if t is None else f"{t:.3g}"
+                                        for t in s["temperatures"]) + " |"
             lat = ", ".join(f"{a:.2f} ({b:.2f})" for a, b in zip(s["stochastic"],
                                                                  s["deterministic"],
                                                                  strict=True))
             met = ", ".join("–" if math.isnan(x) else f"{x:.2f}" for x in s["late_met"])
             thr = "–" if s["threshold"] is None else f"{s['threshold']:.3f}"
             lines.append(f"| {s['seed']} | {thr} | {lat} | {s['within']}/{len(s['stochastic'])}"
-                         f" | {met} |")
+                         f" | {met} |{temps}")
         lines.append("")
     return "\n".join(lines)
 
@@ -159,7 +178,9 @@ def figure(runs: list[dict], path: str) -> None:
     names = sorted(by_variant)
     extra = [n for n in names if any(np.isfinite(r["multiplier"]).any() for r in by_variant[n])]
     online = [n for n in names if "online_r_star" in n]
-    cols = len(names) + len(extra) + len(online)
+    tempered = [n for n in names
+                if any(np.isfinite(r["temperature"]).any() for r in by_variant[n])]
+    cols = len(names) + len(extra) + len(online) + len(tempered)
     fig, axes = plt.subplots(1, cols, figsize=(3.4 * cols, 3.0), squeeze=False)
     axes = list(axes[0])
     x = (np.arange(BINS) + 0.5) / BINS
@@ -186,6 +207,14 @@ def figure(runs: list[dict], path: str) -> None:
             ax.plot(r["steps"][finite] / r["total"], r["threshold"][finite], lw=0.8,
                     label=f"s{r['seed']}")
         ax.set_title(f"{name}\nthreshold R* − ε", fontsize=8)
+        ax.set_xlabel("training (fraction)", fontsize=8)
+    for name in tempered:
+        ax = axes.pop(0)
+        group = by_variant[name]
+        for rank, curve in enumerate(_ranked(group, lambda r: r["temperature"])):
+            ax.plot(x, curve, label=RANKS[rank] if rank < len(RANKS) else str(rank))
+        ax.set_yscale("log")
+        ax.set_title(f"{name}\ntemperature per latent, ranked as left", fontsize=8)
         ax.set_xlabel("training (fraction)", fontsize=8)
     for ax in fig.axes:
         ax.tick_params(labelsize=7)

@@ -78,6 +78,19 @@ def test_latent_temperature_learns_one_coefficient_per_latent_from_its_own_trans
     assert agent.log_temperature.detach()[3] != before[3]  # (the others move by momentum)
 
 
+def test_latent_temperature_episode_rows_carry_their_latents_own_coefficient():
+    agent = _agent("smerl", r_sac=-10.0, latent_temperature=True, learning_starts=10**6)
+    values = [0.1, 0.2, 0.3, 0.4, 0.5]                 # no update runs: they stay put
+    with torch.no_grad():
+        agent.log_temperature.copy_(torch.log(torch.tensor(values)))
+    rows = EnvironmentLoop(PointEnv(), agent).run(1000)
+    assert len({r["latent"] for r in rows}) > 1
+    for row in rows:
+        assert row["latent_temperature"] == pytest.approx(values[row["latent"]])
+    plain = EnvironmentLoop(PointEnv(), _agent("smerl", r_sac=-10.0)).run(200)
+    assert plain and all("latent_temperature" not in r for r in plain)
+
+
 def test_online_r_star_comes_from_latent_0_which_gets_no_intrinsic_reward():
     agent = _agent("smerl", online_r_star=True, r_star_window=2)
     assert not needs_r_sac(agent.config.to_dict())
@@ -178,3 +191,41 @@ def test_a_run_saved_before_the_options_existed_still_resumes(tmp_path):
                              {"agent.r_sac": "-7.5", "total_steps": "600"})
     assert runs.config_to_json(again) == runs.completed(saved)
     assert not again.agent.lagrange
+
+
+def test_the_training_analysis_reads_each_latents_temperature(tmp_path):
+    """benchmarks/beyond_smerl.py: a run whose episode rows carry ``latent_temperature`` gets
+    each latent's last value in its table; a run without the column gets none."""
+    import csv
+    import json
+
+    from benchmarks import beyond_smerl
+
+    def run_dir(name, temps):
+        wd = tmp_path / name
+        wd.mkdir()
+        (wd / "config.json").write_text(json.dumps({
+            "method": "smerl", "seed": 0, "total_steps": 400,
+            "agent": {"num_latents": 2, "latent_temperature": temps is not None}}))
+        (wd / "final.json").write_text(json.dumps({
+            "threshold": -10.0, "latent_returns": [-9.0, -12.0],
+            "stochastic_returns": [-9.5, -12.5]}))
+        keys = ["row", "episode", "env_steps", "latent", "task_return"]
+        keys += ["latent_temperature"] if temps is not None else []
+        with open(wd / "metrics.csv", "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(keys)
+            for i in range(4):
+                w.writerow(["episode", i, 100 * (i + 1), i % 2, -9.0 - 3 * (i % 2)]
+                           + ([temps[i]] if temps is not None else []))
+        return beyond_smerl.load(str(wd))
+
+    table = beyond_smerl.summary([run_dir("a", [0.5, 0.25, 0.4, 0.2])])
+    (row,) = table["smerl+latent_temperature"]
+    assert row["temperatures"] == [0.4, 0.2]
+    assert row["within"] == 1
+    assert math.isnan(row["late_met"][0]) and row["late_met"][1] == 0.0  # last 20%: step 400
+    assert "last temperature" in beyond_smerl.markdown(table)
+    plain = beyond_smerl.summary([run_dir("b", None)])
+    assert plain["smerl"][0]["temperatures"] == [None, None]
+    assert "last temperature" not in beyond_smerl.markdown(plain)
