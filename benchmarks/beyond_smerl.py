@@ -4,6 +4,8 @@ returns against the threshold (docs/beyond_smerl.md).
     python benchmarks/beyond_smerl.py --runs 'results/beyond_nav2d/nav2d-*' \\
         --out results/beyond_nav2d --figure docs/img/beyond_nav2d_traces.png
 
+``--runs`` takes run directories and globs, comma separated, as the report does.
+
 Reads each run's config.json, final.json and metrics.csv(.gz) (episode rows) and writes:
 
 - ``training.md`` / ``training.json``: per variant (method and options) and seed, each latent's
@@ -28,11 +30,11 @@ from __future__ import annotations
 
 import argparse
 import csv
-import glob
 import gzip
 import json
 import math
 import os
+import sys
 from collections import defaultdict
 
 import numpy as np
@@ -226,8 +228,6 @@ def figure(runs: list[dict], path: str) -> None:
 
 def against(dirs: list[str], baseline: str, reps: int) -> str:
     """Markdown: P(variant > the baseline group) per condition (see the module docstring)."""
-    import sys
-
     sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from launchers import report as launcher_report
     from smerl_dmc import report
@@ -257,15 +257,22 @@ def against(dirs: list[str], baseline: str, reps: int) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--runs", required=True, help="glob of run directories")
+    parser.add_argument("--runs", required=True,
+                        help="run directories and/or globs, comma separated (as the report's)")
     parser.add_argument("--out", required=True)
     parser.add_argument("--figure", default=None)
     parser.add_argument("--against", default=None,
                         help="a method: each variant's probability of improvement over it")
     parser.add_argument("--reps", type=int, default=2000)
     args = parser.parse_args()
-    dirs = sorted(d for d in glob.glob(os.path.expanduser(args.runs))
-                  if os.path.exists(os.path.join(d, "final.json")))
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from launchers.common import UserError
+    from launchers.report import expand_runs
+    try:
+        found = expand_runs([os.path.expanduser(p) for p in args.runs.split(",")])
+    except UserError as e:
+        raise SystemExit(str(e)) from None
+    dirs = sorted(d for d in found if os.path.exists(os.path.join(d, "final.json")))
     if not dirs:
         raise SystemExit(f"no finished runs match {args.runs}")
     runs = [load(d) for d in dirs]

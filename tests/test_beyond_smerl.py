@@ -193,7 +193,7 @@ def test_a_run_saved_before_the_options_existed_still_resumes(tmp_path):
     assert not again.agent.lagrange
 
 
-def test_the_training_analysis_reads_each_latents_temperature(tmp_path):
+def test_the_training_analysis_reads_each_latents_temperature(tmp_path, monkeypatch):
     """benchmarks/beyond_smerl.py: a run whose episode rows carry ``latent_temperature`` gets
     each latent's last value in its table; a run without the column gets none."""
     import csv
@@ -229,3 +229,9 @@ def test_the_training_analysis_reads_each_latents_temperature(tmp_path):
     plain = beyond_smerl.summary([run_dir("b", None)])
     assert plain["smerl"][0]["temperatures"] == [None, None]
     assert "last temperature" not in beyond_smerl.markdown(plain)
+    out = tmp_path / "out"                             # the command: globs, comma separated
+    monkeypatch.setattr("sys.argv", ["beyond_smerl", "--runs", f"{tmp_path}/a*,{tmp_path}/b",
+                                     "--out", str(out)])
+    beyond_smerl.main()
+    both = json.loads((out / "training.json").read_text())
+    assert sorted(both) == ["smerl", "smerl+latent_temperature"]
