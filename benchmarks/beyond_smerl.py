@@ -39,6 +39,8 @@ from collections import defaultdict
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # launchers, …
+
 BINS = 10
 
 
@@ -132,9 +134,7 @@ def summary(runs: list[dict]) -> dict:
             "stochastic": stoch,
             "within": int(sum(s >= thr for s in stoch)) if thr is not None else None,
             "late_met": r["late_met"],
-            "multipliers": ([float(r["multiplier"][r["latent"] == z][-1])
-                             if np.isfinite(r["multiplier"][r["latent"] == z]).any()
-                             else None for z in range(r["k"])]),
+            "multipliers": _last_per_latent(r, "multiplier"),
             "temperatures": _last_per_latent(r, "temperature"),
         })
     return dict(out)
@@ -228,7 +228,6 @@ def figure(runs: list[dict], path: str) -> None:
 
 def against(dirs: list[str], baseline: str, reps: int) -> str:
     """Markdown: P(variant > the baseline group) per condition (see the module docstring)."""
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from launchers import report as launcher_report
     from smerl_dmc import report
 
@@ -265,7 +264,6 @@ def main() -> None:
                         help="a method: each variant's probability of improvement over it")
     parser.add_argument("--reps", type=int, default=2000)
     args = parser.parse_args()
-    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     from launchers.common import UserError
     from launchers.report import expand_runs
     try:
