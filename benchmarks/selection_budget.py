@@ -288,10 +288,12 @@ def figure(summary: dict, path: str, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(len(MODES), len(METHOD_NAMES), figsize=(9, 6.5), sharex=True,
-                             squeeze=False)
+    present = {key.split("/")[1] for key in summary}  # runs of one method give one column
+    methods = [(method, name) for method, name in METHOD_NAMES.items() if method in present]
+    fig, axes = plt.subplots(len(MODES), len(methods), sharex=True, squeeze=False,
+                             figsize=(max(6.0, 4.5 * len(methods)), 6.5))
     for r, mode in enumerate(MODES):
-        for c, (method, name) in enumerate(METHOD_NAMES.items()):
+        for c, (method, name) in enumerate(methods):
             ax = axes[r][c]
             for strategy, marker in zip(STRATEGIES, "osd", strict=True):
                 ys = [summary[f"{mode}/{method}/{strategy}-{b}"]["regret"] for b in BUDGETS]

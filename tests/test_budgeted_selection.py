@@ -195,3 +195,22 @@ def test_default_json_is_unchanged_and_the_budgeted_one_goes_to_its_own_file(tmp
     assert budgeted["selection"] == "halving" and budgeted["budget"] == 10
     assert all(sum(c) <= 10 for c in budgeted["select_episodes"])
     assert budgeted["unperturbed_select_means"] == committed["unperturbed_select_means"]
+
+
+@pytest.mark.parametrize("methods", [("smerl",), ("smerl", "sac_diayn")])
+def test_the_benchmark_figure_has_one_column_per_method_it_was_given(tmp_path, methods):
+    from benchmarks import selection_budget as sb
+
+    summary = {f"{mode}/{method}/{strategy}-{b}": {"regret": float(b)}
+               for mode in sb.MODES for method in methods for strategy in sb.STRATEGIES
+               for b in sb.BUDGETS}
+    path = tmp_path / "figure.png"
+    sb.figure(summary, str(path), "title")
+    import matplotlib.pyplot as plt
+
+    fig = plt.gcf()
+    assert path.exists()
+    titles = sorted(ax.get_title() for ax in fig.axes)
+    assert titles == sorted(f"{sb.METHOD_NAMES[m]}, {mode} episodes"
+                            for m in methods for mode in sb.MODES)
+    plt.close(fig)
