@@ -171,9 +171,40 @@ def copy_run(tmp_path):
     return str(wd)
 
 
+def assert_close_tree(got, want, path="", rtol=1e-5, atol=1e-6):
+    """``got`` equals ``want`` in structure, keys, strings and integers, and in floats to within
+    ``rtol``/``atol``: float rounding differs across CPU models (AVX2 against AVX-512) in the
+    last bits, which a nav2d rollout of a committed policy does not amplify beyond 1e-7."""
+    if isinstance(want, dict):
+        assert isinstance(got, dict) and sorted(got) == sorted(want), path
+        for k in want:
+            assert_close_tree(got[k], want[k], f"{path}.{k}", rtol, atol)
+    elif isinstance(want, list):
+        assert isinstance(got, list) and len(got) == len(want), path
+        for i, (g, w) in enumerate(zip(got, want)):
+            assert_close_tree(g, w, f"{path}[{i}]", rtol, atol)
+    elif isinstance(want, float):
+        assert isinstance(got, (int, float)), path
+        assert abs(got - want) <= atol + rtol * abs(want), f"{path}: {got!r} against {want!r}"
+    else:
+        assert got == want, f"{path}: {got!r} against {want!r}"
+
+
+def test_assert_close_tree_fails_beyond_the_tolerance_and_on_any_discrete_change():
+    want = {"a": [1.0, 2], "b": "x"}
+    assert_close_tree({"a": [1.0 + 1e-9, 2], "b": "x"}, want)
+    for bad in ({"a": [1.01, 2], "b": "x"}, {"a": [1.0, 3], "b": "x"}, {"a": [1.0], "b": "x"},
+                {"a": [1.0, 2], "b": "y"}, {"a": [1.0, 2]}):
+        with pytest.raises(AssertionError):
+            assert_close_tree(bad, want)
+
+
 @pytest.mark.skipif(not os.path.exists(os.path.join(COMMITTED, "checkpoints", "policy.pt")),
                     reason="the committed nav2d paper-budget run is not in this checkout")
 def test_default_json_is_unchanged_and_the_budgeted_one_goes_to_its_own_file(tmp_path):
+    """The committed evaluation is reproduced (to float rounding across CPU models; selections
+    and episode lengths exactly), the written default file is what evaluate returned, and the
+    budgeted evaluation leaves it alone and goes to its own file."""
     from launchers import evaluate
 
     def strip(d):
@@ -183,9 +214,9 @@ def test_default_json_is_unchanged_and_the_budgeted_one_goes_to_its_own_file(tmp
     out = evaluate.evaluate(wd, "barrier_minus", workers=1, progress=False)
     with open(os.path.join(COMMITTED, "eval", "barrier_minus.json")) as f:
         committed = json.load(f)
-    assert strip(out) == strip(committed)
+    assert_close_tree(strip(out), strip(committed))
     with open(os.path.join(wd, "eval", "barrier_minus.json")) as f:
-        assert strip(json.load(f)) == strip(committed)
+        assert strip(json.load(f)) == strip(out)
     assert not os.path.exists(os.path.join(wd, "eval", "budget"))
     budgeted = evaluate.evaluate(wd, "barrier_minus", workers=1, progress=False,
                                  selection="halving", budget=10)
@@ -194,7 +225,8 @@ def test_default_json_is_unchanged_and_the_budgeted_one_goes_to_its_own_file(tmp
     assert sorted(os.listdir(os.path.join(wd, "eval"))) == ["barrier_minus.json", "budget"]
     assert budgeted["selection"] == "halving" and budgeted["budget"] == 10
     assert all(sum(c) <= 10 for c in budgeted["select_episodes"])
-    assert budgeted["unperturbed_select_means"] == committed["unperturbed_select_means"]
+    # (on one machine the same episodes give the same bits)
+    assert budgeted["unperturbed_select_means"] == out["unperturbed_select_means"]
 
 
 @pytest.mark.parametrize("methods", [("smerl",), ("smerl", "sac_diayn")])
