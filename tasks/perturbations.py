@@ -8,8 +8,11 @@ run the same hooks (tasks/environment.py).
 - ``ObstaclePerturbation``: a static box prop, 2 cm thick (x), 80 cm wide (y), protruding h above
   the floor. One tall box is compiled for every level; its height is set at run time by moving it
   (``BoxObstacle.after_compile`` / ``initialize_episode``), h = 0 puts its top below the floor.
+  On the Gym robots the box takes the contact parameters of the Gym model's default geom class
+  (as the official obstacle XMLs' wall inherits them); on the dm robots MuJoCo's defaults.
 - ``ForcePerturbation``: a generalised force on a named joint (``qfrc_applied``), written in
-  ``before_step`` during the window (``mode='pulse'``: steps 10..15; ``'sustained'``: 10..end).
+  ``before_step`` during the window (``mode='pulse'``: steps 10..15; ``'sustained'``: 10..end;
+  ``'constant'``: every step of every episode, 1..end, the official code's effective test).
 - ``MotorPerturbation``: zeroes the official code's actuators in ``data.ctrl`` (after the task has
   written the action) during steps 10..10+L.
 - ``BarrierPerturbation`` (nav2d): one box across the start-goal line from one side, its tip
@@ -29,6 +32,7 @@ import numpy as np
 from dm_control import composer, mjcf
 
 from tasks import detour
+from tasks.robots import gym_default_geom_contact
 
 # --------------------------------------------------------------------------------------------
 # Levels and windows (the level grids are the task's: TaskSpec.levels, TaskSpec.grid)
@@ -149,22 +153,48 @@ OBSTACLE_BELOW = 0.01  # h = 0: the top sits this far below the floor (flush sti
 #: the Gym robots' soft contacts (the cheetah's solimp starts at 0) let a geom sink more than
 #: 1 cm into the floor: their h = 0 box sits 10 cm below it (h = 0 is then exactly no box)
 GYM_OBSTACLE_BELOW = 0.1
+#: the contact parameters a Gym robot's box takes from the model's default geom class (the
+#: official wall geom sets only contype = conaffinity = 1, density, size and type; it inherits
+#: the rest): ``tasks.robots.gym_default_geom_contact`` minus contype and conaffinity
+OBSTACLE_INHERITED_FIELDS = ("friction", "solref", "solimp", "margin", "gap", "solmix",
+                             "priority", "condim")
+
+
+def obstacle_contact(task) -> dict:
+    """The contact parameters the task's obstacle box sets: on a Gym robot those of the Gym
+    model's default geom class (``OBSTACLE_INHERITED_FIELDS``, read from the model file), on a
+    dm robot none (the box keeps MuJoCo's defaults, condim 3)."""
+    if robot_kind(task) != "gym":
+        return {}
+    inherited = gym_default_geom_contact(task.robot.spec)
+    return {k: inherited[k] for k in OBSTACLE_INHERITED_FIELDS}
 
 
 class BoxObstacle(composer.Entity):
-    """A static box (no joint) whose top is moved to ``height`` without recompiling."""
+    """A static box (no joint) whose top is moved to ``height`` without recompiling.
+
+    It collides with everything (contype = conaffinity = 1). ``contact`` (field -> value, e.g.
+    ``obstacle_contact(task)``) sets its contact parameters; without it the box has MuJoCo's
+    defaults (friction 1, solref (.02, 1), solimp (.9, .95, .001)) and condim 3."""
 
     def _build(self, x: float, height: float, name: str = "obstacle",
-               below: float = OBSTACLE_BELOW):
+               below: float = OBSTACLE_BELOW, contact: dict | None = None):
         self._mjcf_root = mjcf.RootElement(model=name)
         self._below = float(below)
         self._x = float(x)
         self._height = float(height)
+        self._contact = dict(contact or {})
+        unknown = set(self._contact) - set(OBSTACLE_INHERITED_FIELDS)
+        if unknown:
+            raise ValueError(f"obstacle contact fields must be among {OBSTACLE_INHERITED_FIELDS}"
+                             f"; got {sorted(unknown)}")
         hx, hy = OBSTACLE_HALF_SIZE
         self._geom = self._mjcf_root.worldbody.add(
             "geom", name="box", type="box", size=(hx, hy, OBSTACLE_TALL / 2),
             pos=self.geom_pos(height), contype=1, conaffinity=1, condim=3,
             rgba=(0.6, 0.3, 0.3, 1))
+        for key, value in self._contact.items():
+            setattr(self._geom, key, value)
         self._geom_id = None
 
     @property
@@ -183,6 +213,11 @@ class BoxObstacle(composer.Entity):
     def below(self) -> float:
         """How far below the floor the top sits at h = 0."""
         return self._below
+
+    @property
+    def contact(self) -> dict:
+        """The contact parameters set on the box (empty: MuJoCo's defaults, condim 3)."""
+        return dict(self._contact)
 
     def geom_pos(self, height: float) -> tuple[float, float, float]:
         half = OBSTACLE_TALL / 2
@@ -217,7 +252,12 @@ class BoxObstacle(composer.Entity):
 
 
 class ObstaclePerturbation(Perturbation):
-    """The box at the task's ``spec.obstacle.x`` (for either robot), ``level`` m high."""
+    """The box at the task's ``spec.obstacle.x`` (for either robot), ``level`` m high.
+
+    On the Gym robots its contact is the official wall's: the parameters of the Gym model's
+    default geom class (``obstacle_contact``; cheetah friction .4 and solimp (0, .8, .01),
+    walker friction .7, hopper condim 1, solimp (.8, .8, .01), margin .001). On the dm robots
+    it keeps MuJoCo's defaults (friction 1, condim 3)."""
 
     name = "obstacle"
     TASK_FACTS = ("obstacle",)
@@ -227,7 +267,8 @@ class ObstaclePerturbation(Perturbation):
         super().__init__(task, level)
         self._x = task.spec.obstacle.x
         below = GYM_OBSTACLE_BELOW if robot_kind(task) == "gym" else OBSTACLE_BELOW
-        self._prop = BoxObstacle(x=self._x, height=self._level, below=below)
+        self._prop = BoxObstacle(x=self._x, height=self._level, below=below,
+                                 contact=obstacle_contact(task))
         task.arena.attach(self._prop)
 
     @property
@@ -250,6 +291,10 @@ class ObstaclePerturbation(Perturbation):
             prop_position=list(self._prop.geom_pos(self._level)),
             prop_half_size=[hx, hy, OBSTACLE_TALL / 2],
             prop_top_z=self._level if self._level > 0 else -self._prop.below,
+            prop_contact={k: list(v) if isinstance(v, tuple) else v
+                          for k, v in self._prop.contact.items()},
+            prop_contact_from=("the Gym model's default geom class"
+                               if robot_kind(self._task) == "gym" else "MuJoCo's defaults"),
         )
         return d
 
@@ -259,11 +304,20 @@ class ObstaclePerturbation(Perturbation):
 # --------------------------------------------------------------------------------------------
 
 
-FORCE_MODES = ("pulse", "sustained")
+FORCE_MODES = ("pulse", "sustained", "constant")
+#: the first control step of each force mode's window (the last: PULSE_END for 'pulse', else
+#: the episode's end)
+FORCE_FIRST_STEP = {"pulse": WINDOW_START, "sustained": WINDOW_START, "constant": 1}
 
 
 class ForcePerturbation(_WindowedPerturbation):
-    """The robot's calibrated push (``task.robot.spec.force``: joint, sign, scale)."""
+    """The robot's calibrated push (``task.robot.spec.force``: joint, sign, scale).
+
+    Modes (``FORCE_MODES``): ``'pulse'`` applies it on control steps 10..15 (the paper's test as
+    written), ``'sustained'`` on 10..end, ``'constant'`` on every step of every episode, 1..end:
+    the official code's effective test (it writes ``qfrc_applied[4] = -F`` and never clears it,
+    so after the first episode on an env instance the torque is on from the first step to the
+    last). On the Gym robots the level is the paper's force magnitude unscaled (scale 1)."""
 
     name = "force"
     OPTIONS = {"mode": "pulse", "scale": None}
@@ -293,11 +347,18 @@ class ForcePerturbation(_WindowedPerturbation):
         self._joint = task.robot.joint(cal.joint)
         self._dof = None
         self._qfrc = None
+        self._first = FORCE_FIRST_STEP[mode]
         self._last = PULSE_END if mode == "pulse" else math.inf
 
     @property
     def mode(self) -> str:
         return self._mode
+
+    def window(self):
+        return (self._first, self._last)
+
+    def is_active(self, step: int) -> bool:
+        return self._first <= step <= self._last
 
     @property
     def force(self) -> float:

@@ -109,7 +109,8 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
       **options_: ``backend`` (``'fast'``, default, or ``'composer'``); locomotion tasks:
         ``robot`` (``'dm'``, default: dm_control.suite's robot; ``'gym'``: the Gym model of the
         paper's code, with its level grids ``levels(name, perturbation, 'gym')``); force: ``mode``
-        (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end) and ``scale``
+        (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end; ``'constant'``:
+        steps 1..end of every episode, the official effective test) and ``scale``
         (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,
         ``'u'``). ``options(name, perturbation)`` lists them.
       adversary: ``None`` (default) or the force bound (N) of a RARL adversary hook installed

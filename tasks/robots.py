@@ -10,7 +10,9 @@ Two families of the three locomotion robots (``RobotSpec.kind``):
   paper's frame skip 5 on the models' own physics timesteps and integrators. With the same
   fixes plus the Gym floor's contact parameters on the arena floor (``gym_floor_contact``) the
   states equal gymnasium's own environments stepped with the same model and frame skip
-  (tests/test_gym_robots.py).
+  (tests/test_gym_robots.py). The obstacle box on a Gym robot takes the contact parameters of
+  the model's default geom class (``gym_default_geom_contact``), as the official obstacle
+  XMLs' wall inherits them.
 
 The XMLs are never copied: only the parts that conflict with (or silently change physics after)
 ``arena.attach`` are edited in memory; see docs/tasks.md.
@@ -264,22 +266,33 @@ def _total_mass_inertials(path: str, total_mass: float) -> tuple:
     return tuple(out)
 
 
-_FLOOR_CONTACT_FIELDS = ("friction", "solref", "solimp", "margin", "gap", "solmix", "priority",
-                         "condim", "contype", "conaffinity")
+#: the compiled geom fields that decide a contact (MuJoCo mixes them pairwise per contact)
+_CONTACT_FIELDS = ("friction", "solref", "solimp", "margin", "gap", "solmix", "priority",
+                   "condim", "contype", "conaffinity")
+#: the name of the bare geom ``_gym_geom_contact`` adds to read the default geom class
+_DEFAULT_CLASS_PROBE = "default_geom_class_probe"
 
 
 @functools.cache
-def _gym_floor_contact(xml: str) -> tuple:
+def _gym_geom_contact(xml: str, geom: str | None) -> tuple:
+    """((field, value), ...) of ``_CONTACT_FIELDS`` of the geom named ``geom`` of gymnasium's
+    ``xml`` as MuJoCo compiles it; ``geom=None``: of a geom with no attributes but its type and
+    size added to the model's worldbody, i.e. what the model's ``<default><geom .../>`` class
+    gives a geom that sets none of them."""
     import mujoco
 
     root = mjcf.from_path(os.path.join(gym_assets_dir(), xml))
     root.compiler.settotalmass = None  # (masses do not matter here; avoids its deprecation)
+    if geom is None:
+        geom = _DEFAULT_CLASS_PROBE
+        root.worldbody.add("geom", name=geom, type="box", size=(0.01, 0.01, 0.01),
+                           pos=(0.0, 0.0, -10.0))
     model = mjcf.Physics.from_mjcf_model(root).model.ptr
-    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, "floor")
+    g = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_GEOM, geom)
     if g < 0:
-        raise ValueError(f"gymnasium's {xml} has no geom named 'floor'")
+        raise ValueError(f"gymnasium's {xml} has no geom named {geom!r}")
     out = []
-    for field in _FLOOR_CONTACT_FIELDS:
+    for field in _CONTACT_FIELDS:
         value = getattr(model, "geom_" + field)[g]
         value = np.asarray(value).tolist()
         out.append((field, tuple(value) if isinstance(value, list) else value))
@@ -289,7 +302,17 @@ def _gym_floor_contact(xml: str) -> tuple:
 def gym_floor_contact(spec: RobotSpec) -> dict:
     """The compiled contact parameters of the Gym model's own floor geom (its friction,
     solref, solimp, margin, ... come from the model's defaults), for the arena's floor."""
-    return dict(_gym_floor_contact(spec.xml))
+    return dict(_gym_geom_contact(spec.xml, "floor"))
+
+
+def gym_default_geom_contact(spec: RobotSpec) -> dict:
+    """The compiled contact parameters (``_CONTACT_FIELDS``) a geom that sets none of them gets
+    from the Gym model's default geom class: what the official obstacle XMLs' wall inherits
+    (it sets only contype, conaffinity, density, size and type). E.g. half_cheetah.xml:
+    friction (.4, .1, .1), solimp (0, .8, .01, ...), solref (.02, 1), condim 3."""
+    if spec.kind != "gym":
+        raise ValueError(f"the {spec.name} robot of kind {spec.kind!r} is not a Gym model")
+    return dict(_gym_geom_contact(spec.xml, None))
 
 
 def _fix_suite_model(root: mjcf.RootElement, spec: RobotSpec) -> None:
