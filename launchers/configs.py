@@ -71,13 +71,14 @@ class Protocol:
 
 
 def _locomotion_conditions() -> dict[str, tuple[str, dict]]:
-    """The locomotion tasks' conditions. The force test runs in both modes: the paper's pulse
-    (steps 10..15) and the sustained torque the official code effectively applied
-    (docs/tasks.md)."""
+    """The locomotion tasks' conditions, the paper's Figure 5 columns: the obstacle, the force
+    test the official code effectively ran (a constant torque on every step of every episode:
+    it writes ``qfrc_applied`` and never clears it), the force pulse the paper describes (steps
+    10..15) and the dead motors (docs/tasks.md)."""
     return {
         "obstacle": ("obstacle", {}),
+        "force_constant": ("force", {"mode": "constant"}),
         "force_pulse": ("force", {"mode": "pulse"}),
-        "force_sustained": ("force", {"mode": "sustained"}),
         "motor": ("motor", {}),
     }
 
@@ -99,9 +100,13 @@ PROTOCOLS = {
             "wall_offset": ("wall", {"layout": "offset"}),
             "wall_u": ("wall", {"layout": "u"}),
         }),
+    # The paper's robots: Gym's half_cheetah, walker2d and hopper (tasks/robots.py). The dm
+    # robots remain options (--config.env.robot=dm) but are a different benchmark: the dm
+    # cheetah's floor grips at friction 1.0 against 0.4, its contacts and joint limits are stiff
+    # against Gym's soft ones, and the dm walker and hopper cannot do the task (docs/tasks.md).
     "cheetah_goal": Protocol(budget=200_000, checkpoint_every=20_000,
-                             eval_conditions=_locomotion_conditions(), record=("obstacle", 0.2)),
-    # the paper's walker and hopper: Gym's models (the dm ones cannot do the task; docs/tasks.md)
+                             eval_conditions=_locomotion_conditions(), record=("obstacle", 0.2),
+                             env={"robot": "gym"}),
     "walker_velocity": Protocol(budget=1_000_000, checkpoint_every=50_000,
                                 eval_conditions=_locomotion_conditions(), record=("force", 50.0),
                                 env={"robot": "gym"}),
@@ -132,7 +137,7 @@ def eval_conditions(task: str) -> dict[str, tuple[str, dict]]:
             for name, (pert, opts) in PROTOCOLS[task].eval_conditions.items()}
 
 
-def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
+def resolve_condition(task: str, name: str, force_mode: str = "constant") -> str:
     """The evaluation condition ``name`` stands for: a condition name is itself; the plain
     perturbation name ``force`` is an alias of ``force_<force_mode>`` (a run's
     ``config.eval.force_mode``). Anything else raises ValueError naming the valid choices."""
@@ -148,7 +153,7 @@ def resolve_condition(task: str, name: str, force_mode: str = "pulse") -> str:
 
 
 # The level axis of each perturbation in the report's figures (a condition takes its
-# perturbation's: force_pulse and force_sustained read force's; launchers/report.py).
+# perturbation's: force_constant and force_pulse read force's; launchers/report.py).
 PERTURBATION_XLABEL = {
     "obstacle": "obstacle height (m)", "force": "force magnitude (level)",
     "motor": "motor-failure duration (steps)", "wall": "wall half-length",
@@ -191,6 +196,6 @@ def get_config(task: str = "nav2d", method: str = "smerl") -> ml_collections.Con
         "workers": 0,                # processes; 0 = every core
         "seed": 0,                   # base of the evaluation episodes' seeds
         "perturbations": tuple(PROTOCOLS[task].eval_conditions),  # evaluated by default
-        "force_mode": "pulse",       # what the plain name 'force' means: force_<force_mode>
+        "force_mode": "constant",    # what the plain name 'force' means: force_<force_mode>
     })
     return c

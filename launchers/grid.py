@@ -173,7 +173,7 @@ def run_name(method: str, seed: int, point: dict | None = None, *,
                     + [f"s{seed}"])
 
 
-def evaluations(task: str, evaluate, force_mode: str = "pulse") -> tuple:
+def evaluations(task: str, evaluate, force_mode: str = "constant") -> tuple:
     """Evaluation condition names (configs.EVAL_CONDITIONS; ``force`` is an alias of
     ``force_<force_mode>``), or every condition of the task for ``("all",)``."""
     if not evaluate:

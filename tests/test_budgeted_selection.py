@@ -181,7 +181,7 @@ def assert_close_tree(got, want, path="", rtol=1e-5, atol=1e-6):
             assert_close_tree(got[k], want[k], f"{path}.{k}", rtol, atol)
     elif isinstance(want, list):
         assert isinstance(got, list) and len(got) == len(want), path
-        for i, (g, w) in enumerate(zip(got, want)):
+        for i, (g, w) in enumerate(zip(got, want, strict=True)):
             assert_close_tree(g, w, f"{path}[{i}]", rtol, atol)
     elif isinstance(want, float):
         assert isinstance(got, (int, float)), path

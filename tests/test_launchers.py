@@ -128,45 +128,46 @@ def trained_cheetah(tmp_path_factory):
 
 def test_force_modes_are_evaluated_each_into_its_own_file(trained_cheetah):
     wd = trained_cheetah
-    for condition in ("force_pulse", "force_sustained"):
+    for condition in ("force_pulse", "force_constant"):
         launch("evaluate", f"--workdir={wd}", f"--perturbation={condition}")
     pulse = json.load(open(os.path.join(wd, "eval", "force_pulse.json")))
-    sustained = json.load(open(os.path.join(wd, "eval", "force_sustained.json")))
+    constant = json.load(open(os.path.join(wd, "eval", "force_constant.json")))
     assert not os.path.exists(os.path.join(wd, "eval", "force.json"))
     assert (pulse["condition"], pulse["perturbation"]) == ("force_pulse", "force")
-    assert (sustained["condition"], sustained["perturbation"]) == ("force_sustained", "force")
+    assert (constant["condition"], constant["perturbation"]) == ("force_constant", "force")
     assert pulse["perturbation_options"]["mode"] == "pulse"
-    assert sustained["perturbation_options"]["mode"] == "sustained"
-    assert pulse["levels"] == sustained["levels"] == list(np.arange(100.0, 1901.0, 100.0))
-    for p, s in zip(pulse["per_level"], sustained["per_level"], strict=True):
-        # same seeds, every episode runs its 500 steps: identical up to step 15, then the
-        # sustained torque keeps acting, so every selection episode's return must differ
-        assert p["select_seeds"] == s["select_seeds"]
-        assert p["env_steps"] == s["env_steps"] == 500 * 2
-        assert np.all(np.asarray(p["select_returns"]) != np.asarray(s["select_returns"]))
+    assert constant["perturbation_options"]["mode"] == "constant"
+    assert pulse["levels"] == constant["levels"] == list(np.arange(100.0, 1901.0, 100.0))
+    for p, c in zip(pulse["per_level"], constant["per_level"], strict=True):
+        # same seeds, every episode runs its 500 steps; the constant torque acts on every one of
+        # them, the pulse on steps 10..15 only, so every selection episode's return differs
+        assert p["select_seeds"] == c["select_seeds"]
+        assert p["env_steps"] == c["env_steps"] == 500 * 2
+        assert np.all(np.asarray(p["select_returns"]) != np.asarray(c["select_returns"]))
     # the unperturbed reference does not depend on the condition
-    assert pulse["unperturbed_select_means"] == sustained["unperturbed_select_means"]
+    assert pulse["unperturbed_select_means"] == constant["unperturbed_select_means"]
 
 
 def test_evaluation_conditions_resolve_and_unknown_ones_are_refused(trained_cheetah):
     from launchers import evaluate, runs
 
     config = runs.load_run_config(trained_cheetah)
-    every = ["obstacle", "force_pulse", "force_sustained", "motor"]
+    every = ["obstacle", "force_constant", "force_pulse", "motor"]
+    assert config.env.robot == "gym"  # the paper preset's robot
     assert list(config.eval.perturbations) == every
     assert evaluate.selected_conditions(config, None) == every
     assert evaluate.selected_conditions(config, "all") == every
+    assert evaluate.selected_conditions(config, "force") == ["force_constant"]
+    config.eval.force_mode = "pulse"  # the plain name follows the run's force mode
     assert evaluate.selected_conditions(config, "force") == ["force_pulse"]
-    config.eval.force_mode = "sustained"  # the plain name follows the run's force mode
-    assert evaluate.selected_conditions(config, "force") == ["force_sustained"]
     config.eval.perturbations = ("obstacle", "force", "motor")  # an older run's config
-    assert evaluate.selected_conditions(config, None) == ["obstacle", "force_sustained", "motor"]
+    assert evaluate.selected_conditions(config, None) == ["obstacle", "force_pulse", "motor"]
     proc = launch("evaluate", f"--workdir={trained_cheetah}", "--perturbation=force_gentle",
                   check=False)
     lines = [line for line in proc.stderr.strip().splitlines() if line]
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0].startswith("error: unknown evaluation condition 'force_gentle'")
-    assert "valid: obstacle, force_pulse, force_sustained, motor" in lines[0]
+    assert "valid: obstacle, force_constant, force_pulse, motor" in lines[0]
     assert not os.path.exists(os.path.join(trained_cheetah, "eval", "force_gentle.json"))
 
 

@@ -103,14 +103,13 @@ def test_fig6_preset_is_the_papers_alpha_epsilon_points(tmp_path):
     # the plain name 'force' is an alias of force_<eval.force_mode>; 'all' = every condition
     alias = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
                          evaluate=("force", "force_pulse"))
-    assert all(r.evaluate == ("force_pulse",) for r in alias)
+    assert all(r.evaluate == ("force_constant", "force_pulse") for r in alias)
     every = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"), r_sac=r_sac,
-                         evaluate=("all",), fixed={"eval.force_mode": "sustained"})
-    assert every[0].evaluate == ("obstacle", "force_pulse", "force_sustained", "motor")
-    sustained = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"),
-                             r_sac=r_sac, evaluate=("force",),
-                             fixed={"eval.force_mode": "sustained"})
-    assert sustained[0].evaluate == ("force_sustained",)
+                         evaluate=("all",), fixed={"eval.force_mode": "pulse"})
+    assert every[0].evaluate == ("obstacle", "force_constant", "force_pulse", "motor")
+    pulse = grid.expand([(tasks, methods, axes)], [0], root=str(tmp_path / "s"),
+                         r_sac=r_sac, evaluate=("force",), fixed={"eval.force_mode": "pulse"})
+    assert pulse[0].evaluate == ("force_pulse",)
     assert all(float(r.overrides["agent.r_sac"]) == 123.5 for r in out)
     assert out[0].name == "cheetah_goal-smerl-agent.alpha=0.1-agent.eps_fraction=0.1-s0"
     both = grid.expand(sweep.PRESETS["sensitivity"]["blocks"], [0], root=str(tmp_path / "s"),
