@@ -7,10 +7,13 @@ keeps only those evaluation conditions of the runs (default: every one they hold
 ``report.md`` (robustness tables with bootstrap CIs, SMERL's per-latent tables),
 ``robustness_*.png`` (Figure 5), ``latents_*.md`` (Tables 4-9), ``suboptimality_*.png``
 (Figure 8), ``sensitivity_*.png`` (Figures 6-7, when runs vary α or ε) and ``paths_*.png``
-(latent paths from recordings); per evaluation condition, level-means, ranks and rliable's IQM
-and probability of improvement in ``report.md`` and ``aggregate_*.json``. Runs are grouped by
-task, method and the config values that differ between them; only seeds are averaged
-(``--bootstrap_reps``: rliable's resamples).
+(latent paths from recordings); per evaluation condition, level-means, ranks, each run's
+level-mean with SMERL's gate health, and rliable's IQM and probability of improvement with the
+permutation p, and per task the same over its conditions, in ``report.md`` and
+``aggregate_*.json``. The unit of every statistic is the run (seed): a run's score on a
+condition is its level-mean and every interval resamples whole runs (docs/protocol.md,
+"Aggregation"). Runs are grouped by task, method and the config values that differ between
+them; only seeds are averaged (``--bootstrap_reps``: the resamples of each rliable estimate).
 
 smerl_dmc.report draws what the run records say; ``load_run`` adds how each run is shown: its
 method's label, style and order (launchers/methods.py), each condition's level axis label

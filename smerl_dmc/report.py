@@ -27,8 +27,9 @@ bookkeeping fields; only seeds are averaged. A condition is an eval file's stem 
 markdown and JSON under ``out``):
 
 - ``robustness_<task>_<perturbation>.png`` + a markdown table: per run group, the reported return
-  of the selected latent per level, mean over seeds with a ±0.5·std band (numpy ddof=0, as the
-  official plotting script) and a bootstrap 95% CI over seeds in the table (Figure 5);
+  of the selected latent per level, mean over seeds (bold) with a ±0.5·std band (numpy ddof=0,
+  as the official plotting script) and each seed's own curve (thin), and a bootstrap 95% CI
+  over seeds in the table (Figure 5);
 - ``latents_<task>_<perturbation>_<run>.md``: per-latent selection means per level with the
   selected latent marked (Tables 4-9);
 - ``suboptimality_<task>_<perturbation>.png`` (Figure 8): where the evaluation carries the exact
@@ -40,11 +41,28 @@ markdown and JSON under ``out``):
 - ``sensitivity_<task>_<perturbation>[_<method>]_{alpha,eps}.png``: curves per α (the other
   values fixed) and per ε, for every method whose runs vary them (Figures 6-7; SMERL's files
   carry no method name);
-- per condition, in ``report.md`` and ``aggregate_<task>_<perturbation>.json``: each run group's
-  level-mean (mean over levels of the reported return, per seed) with a bootstrap CI over seeds,
-  a rank table (groups ranked per level by their mean over seeds) and rliable's IQM and
-  probability of improvement of SMERL over every other method, with stratified bootstrap CIs,
-  on per-level min-max normalised scores (``rliable_statistics``);
+- per condition, in ``report.md`` and ``aggregate_<task>_<perturbation>.json``, with the run
+  (seed) as the unit of every statistic: each run group's level-mean (a run's score on the
+  condition: the mean over its levels of its reported return) with a bootstrap CI resampling
+  whole runs, a rank table (groups ranked per level by their mean over seeds), each run's
+  level-mean with its gate health, and rliable's IQM and probability of improvement of SMERL
+  over every other method on runs × 1 matrices of the runs' level-means (return units), with
+  bootstrap CIs resampling whole runs (``rliable_statistics``), each P(X > Y) beside the
+  two-sided permutation p of the difference of mean level-means over relabellings of the seed
+  labels (``permutation_test``: exact up to ``PERMUTATION_EXACT_MAX`` relabellings);
+- per task, over its conditions (``aggregate_<task>.json``): the same IQM, probability of
+  improvement and permutation p on runs × conditions matrices of the runs' level-means,
+  min-max normalised per condition, with CIs that resample whole runs
+  (``condition_statistics``);
+- small samples are said as they are: a group of one run prints its value without an
+  interval, and where a percentile bootstrap CI of n runs is their [min, max] (n ≤ 3) the text
+  gives its coverage, 1 − 2·0.5^n (``interval_notes``), and the smallest p the seed counts
+  allow (``permutation_notes``);
+- gate health (``training_summary``'s ``gate``): for every run whose agent config has SMERL's
+  gate, the share of its training episodes whose own task return is at or above the threshold
+  over the last 20% of env steps and over the whole run, in the run summary and the
+  per-condition per-run tables; a gated run with no episode at or above it is marked
+  ``GATE_NEVER_OPENED`` in every table and legend (``shown_label``) and stays in the means;
 - ``paths_<task>_<run>.png``: each latent's torso/point path from a recording (the README
   picture); for planar tasks one panel per recording, with the perturbation's boxes drawn.
 """
@@ -114,15 +132,48 @@ def load_run(workdir: str) -> dict:
         "paths": recordings[0]["paths"] if recordings else None,
         "recordings": recordings,
         "final": final,
-        "training": training_summary(os.path.join(workdir, "metrics.csv")),
+        "training": training_summary(os.path.join(workdir, "metrics.csv"),
+                                     threshold=run_threshold(cfg, final)),
     }
 
 
-def training_summary(metrics_csv: str, last_fraction: float = 0.2) -> dict | None:
+def run_threshold(config: dict | None, final: dict | None = None) -> float | None:
+    """SMERL's gate threshold of a run whose agent config has the gate on: final.json's
+    ``threshold``, else the config's absolute ``agent.threshold``, else R_SAC − eps_fraction ·
+    |R_SAC| from ``agent.r_sac`` and ``agent.eps_fraction``; None for an ungated run or where
+    none of these is recorded (a threshold that moves, ``online_r_star``, is read per episode
+    from metrics.csv's ``threshold`` column by ``training_summary``)."""
+    agent = (config or {}).get("agent") or {}
+    if not agent.get("gate"):
+        return None
+    for value in ((final or {}).get("threshold"), agent.get("threshold")):
+        if value is not None and np.isfinite(float(value)):
+            return float(value)
+    r_sac, eps = agent.get("r_sac"), agent.get("eps_fraction")
+    if r_sac is not None and eps is not None:
+        return float(r_sac) - float(eps) * abs(float(r_sac))
+    return None
+
+
+def _number(text) -> float:
+    try:
+        return float(text)
+    except (TypeError, ValueError):
+        return np.nan
+
+
+def training_summary(metrics_csv: str, last_fraction: float = 0.2,
+                     threshold: float | None = None) -> dict | None:
     """Per latent, over the training episodes of the last ``last_fraction`` of env steps: the
     number of episodes, their mean task return and the fraction whose gate was open (SMERL's
-    diversity reward applied). Reads ``metrics.csv`` or, where a committed result keeps it
-    compressed, ``metrics.csv.gz``; None without either."""
+    diversity reward applied, as metrics.csv records it). With a gate threshold (``threshold``,
+    or a per-episode ``threshold`` column, which takes precedence where it holds a number),
+    ``gate`` is the run's gate health: over every latent's episodes, the fraction whose own task
+    return is at or above the threshold over the last ``last_fraction`` of env steps
+    (``over_last``) and over the whole run (``over_all``), the episode counts, and ``opened``
+    (whether any training episode reached the threshold); None without a threshold. Reads
+    ``metrics.csv`` or, where a committed result keeps it compressed, ``metrics.csv.gz``; None
+    without either."""
     import csv
     import gzip
 
@@ -139,38 +190,97 @@ def training_summary(metrics_csv: str, last_fraction: float = 0.2) -> dict | Non
     last = max(float(r["env_steps"]) for r in rows)
     since = (1.0 - last_fraction) * last
     per: dict[int, list[tuple[float, float]]] = defaultdict(list)
+    over, recent = [], []  # per episode with a threshold: at or above it; in the last part
     for r in rows:
+        ret = float(r["task_return"])
+        thr = _number(r.get("threshold"))
+        thr = thr if not np.isnan(thr) else (np.nan if threshold is None else float(threshold))
+        if not np.isnan(thr):
+            over.append(ret >= thr)
+            recent.append(float(r["env_steps"]) > since)
         if float(r["env_steps"]) > since:
             gate = r.get("gate_open", "")
             per[int(r.get("latent") or 0)].append(
-                (float(r["task_return"]), float(gate) if gate not in ("", "nan") else np.nan))
-    return {"since_env_steps": since, "latents": {
+                (ret, float(gate) if gate not in ("", "nan") else np.nan))
+    health = None
+    if over:
+        over_a, recent_a = np.array(over), np.array(recent)
+        health = {"threshold": threshold, "episodes": int(len(over_a)),
+                  "episodes_last": int(recent_a.sum()),
+                  "over_all": float(over_a.mean()),
+                  "over_last": float(over_a[recent_a].mean()) if recent_a.any() else None,
+                  "opened": bool(over_a.any())}
+    return {"since_env_steps": since, "gate": health, "latents": {
         z: {"episodes": len(v), "mean_return": float(np.mean([x[0] for x in v])),
             "gate_open_fraction": float(np.nanmean([x[1] for x in v]))
             if not all(np.isnan(x[1]) for x in v) else None}
         for z, v in sorted(per.items())}}
 
 
+# How a run whose gate never opened is marked in every table and legend: no training episode
+# reached the threshold, so no transition got the diversity reward and the run trained as SAC-K.
+GATE_NEVER_OPENED = "gate never opened (trained as SAC-K)"
+
+
+def gate_health(record: dict) -> dict | None:
+    """The run's gate health (``training_summary``'s ``gate``), for a run whose agent config
+    has the gate on; None otherwise or where the run's metrics are not at hand."""
+    if not _gated(record):
+        return None
+    return (record.get("training") or {}).get("gate")
+
+
+def gate_never_opened(record: dict) -> bool:
+    """Whether the gated run's gate never opened: no training episode at or above the
+    threshold (False where that is not known)."""
+    health = gate_health(record)
+    return bool(health and health["episodes"] and not health["opened"])
+
+
+def _fraction(value) -> str:
+    return "—" if value is None else f"{value:.0%}"
+
+
+def _gate_cells(health: dict | None) -> tuple[str, str]:
+    """(last 20%, whole run) cells of a run's share of training episodes at or above the
+    threshold."""
+    if health is None:
+        return "—", "—"
+    return _fraction(health["over_last"]), _fraction(health["over_all"])
+
+
 def run_summary_table(runs: Iterable[dict]) -> str:
     """Per run and latent: deterministic and stochastic returns on the training task
-    (final.json), and the last training episodes' mean return and gate-open fraction."""
+    (final.json), and the last training episodes' mean return and gate-open fraction; per gated
+    run its gate health (the share of training episodes at or above the threshold over the last
+    20% of env steps and over the whole run), a run whose gate never opened marked."""
     lines = ["### Runs: per-latent returns on the training task and the gate", "",
              "det.: mean deterministic return (final.json); stoch.: mean of fresh stochastic "
              "episodes; train: mean return of the training episodes in the last 20% of steps; "
-             "gate: fraction of those episodes with the gate open (SMERL's threshold reached)",
-             "", "| run | threshold | latent | det. | stoch. | train | gate |",
-             "|---|---|---|---|---|---|---|"]
+             "gate: fraction of those episodes with the gate open (SMERL's threshold reached); "
+             "≥ threshold (last 20% / whole run): over every latent's training episodes, the "
+             "share whose own task return is at or above the threshold, for runs with SMERL's "
+             f"gate. A gated run none of whose training episodes reached the threshold is "
+             f"marked \"{GATE_NEVER_OPENED}\": its diversity reward was zero throughout.",
+             "", "| run | threshold | ≥ threshold (last 20% / whole run) | latent | det. | "
+             "stoch. | train | gate |", "|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["task"], _method_order(r), r["label"])):
         final, training = r.get("final") or {}, r.get("training") or {}
         det = final.get("latent_returns") or []
         sto = final.get("stochastic_returns") or []
         thr = final.get("threshold")
         lat = (training.get("latents") or {})
-        for z in range(max(len(det), len(lat))):
+        health = gate_health(r)
+        last, whole = _gate_cells(health)
+        name = r["label"] + (f" ({GATE_NEVER_OPENED})" if gate_never_opened(r) else "")
+        for z in range(max(len(det), len(lat), 1)):
             t = lat.get(z, {})
             gate = t.get("gate_open_fraction")
-            cells = [r["label"] if z == 0 else "",
-                     (f"{thr:.2f}" if thr is not None else "—") if z == 0 else "", str(z),
+            first = z == 0
+            cells = [name if first else "",
+                     (f"{thr:.2f}" if thr is not None else "—") if first else "",
+                     (f"{last} / {whole}" if health is not None else "—") if first else "",
+                     str(z),
                      f"{det[z]:.2f}" if z < len(det) else "—",
                      f"{sto[z]:.2f}" if z < len(sto) else "—",
                      f"{t['mean_return']:.2f}" if t else "—",
@@ -375,8 +485,29 @@ def aggregate(runs: Iterable[dict], task: str, perturbation: str) -> dict:
             "method_style": g["method_style"],
             "featured": g["featured"],
             "xlabel": (rs[0].get("xlabels") or {}).get(perturbation, perturbation),
+            "run_labels": [r["label"] for r in rs],
+            "gate": [gate_health(r) for r in rs],
+            "never_opened": [r["seed"] for r in rs if gate_never_opened(r)],
         }
     return out
+
+
+def _gate_note(a: dict) -> str:
+    """``seed 2: gate never opened (trained as SAC-K)`` for a group holding such runs, else
+    empty."""
+    seeds = a.get("never_opened") or []
+    if not seeds:
+        return ""
+    return (("seed " if len(seeds) == 1 else "seeds ") + ", ".join(map(str, seeds))
+            + f": {GATE_NEVER_OPENED}")
+
+
+def shown_label(a: dict, n: bool = False) -> str:
+    """A group's label in tables and legends: with ``n``, its number of runs (``SMERL (n=3)``),
+    and the runs whose gate never opened marked (``SMERL (n=3; seed 2: gate never opened
+    (trained as SAC-K))``)."""
+    parts = ([f"n={len(a['seeds'])}"] if n else []) + ([_gate_note(a)] if _gate_note(a) else [])
+    return a["label"] + (f" ({'; '.join(parts)})" if parts else "")
 
 
 def _xlabel(agg: dict, perturbation: str) -> str:
@@ -396,13 +527,14 @@ def _common_levels(agg: dict, what: str) -> list:
 
 
 def level_means(agg: dict) -> dict:
-    """{group id: {"per_seed" [S], "mean", "ci_lo", "ci_hi"}}: per seed, the mean over the
-    condition's levels of the reported return; over seeds, their mean and a percentile
-    bootstrap 95% CI (``bootstrap_ci``)."""
+    """{group id: {"per_seed" [S], "mean", "ci_lo", "ci_hi"}}: per run (seed), its score on the
+    condition: the mean over the condition's levels of its reported return; over runs, their
+    mean and a percentile bootstrap 95% CI resampling whole runs (``bootstrap_ci``; None and
+    None with one run: an interval needs at least two)."""
     out = {}
     for gid, a in agg.items():
         per_seed = a["per_seed"].mean(axis=1)
-        lo, hi = bootstrap_ci(per_seed)
+        lo, hi = bootstrap_ci(per_seed) if len(per_seed) >= 2 else (None, None)
         out[gid] = {"per_seed": per_seed, "mean": float(per_seed.mean()), "ci_lo": lo,
                     "ci_hi": hi}
     return out
@@ -420,38 +552,189 @@ def rank_table(agg: dict) -> dict:
     return {"groups": gids, "levels": levels, "ranks": ranks, "mean_rank": ranks.mean(axis=0)}
 
 
-def normalised_scores(agg: dict) -> dict[str, np.ndarray]:
-    """rliable's score matrices: per group, runs (seeds) × levels of the reported return,
-    min-max normalised per level over every run of every group at that level (0 = the worst
-    run at that level, 1 = the best); a level where every run scored the same is 0.5."""
+# ------------------------------------------------------------------ small-sample honesty
+def minmax_coverage(n: int) -> float:
+    """The probability that [min, max] of ``n`` independent runs covers the median of the runs'
+    distribution: 1 − 2·0.5^n (0.75 for three runs)."""
+    return 1.0 - 2.0 * 0.5 ** n
+
+
+def bootstrap_ci_is_range(n: int, level: float = 0.95) -> bool:
+    """Whether a percentile bootstrap ``level`` CI of the mean of ``n`` runs is their own [min,
+    max]: a resample made only of the lowest (highest) run has probability n^-n; where that
+    is at least the tail (1 − level)/2 the tail quantile is that run (n ≤ 3 at 95%)."""
+    return n >= 2 and float(n) ** -n >= (1.0 - level) / 2.0
+
+
+def interval_notes(ns: Iterable[int], level: float = 0.95, short: bool = False) -> str:
+    """Sentences for a table whose groups hold ``ns`` runs: that a group of one run shows its
+    value alone, and for each small n whose bootstrap CI is the runs' [min, max], its actual
+    coverage (``minmax_coverage``), so nobody reads those intervals as ``level`` ones
+    (``short``: one clause each, for the tables after the first of a condition)."""
+    ns = sorted(set(int(n) for n in ns))
+    out = []
+    if 1 in ns:
+        out.append("A group of one run shows its value alone: intervals need ≥ 2 runs.")
+    for n in ns:
+        if bootstrap_ci_is_range(n, level) and short:
+            out.append(f"With n = {n} runs a bootstrap CI of a mean is the runs' [min, max], "
+                       f"which covers about {minmax_coverage(n):.0%} (1 − 2·0.5^{n}), not "
+                       f"{level:.0%}.")
+        elif bootstrap_ci_is_range(n, level):
+            out.append(
+                f"With n = {n} runs a percentile bootstrap {level:.0%} CI of a mean is the runs' "
+                f"own [min, max] (a resample of only the lowest run has probability "
+                f"{n}^-{n} = {float(n) ** -n:.1%} ≥ {(1 - level) / 2:.1%}); [min, max] of {n} "
+                f"runs covers the median of the runs' distribution with probability "
+                f"1 − 2·0.5^{n} = {minmax_coverage(n):.0%}, not {level:.0%}: read these "
+                "intervals as the range of the runs.")
+    return " ".join(out)
+
+
+def _interval(point: float, lo, hi, fmt: str = ".1f") -> str:
+    """``point [lo, hi]``, or the point alone where there is no interval (one run)."""
+    if lo is None or hi is None or not (np.isfinite(lo) and np.isfinite(hi)):
+        return f"{point:{fmt}}"
+    return f"{point:{fmt}} [{lo:{fmt}}, {hi:{fmt}}]"
+
+
+def _json_ci(lo, hi) -> list | None:
+    if lo is None or hi is None or not (np.isfinite(lo) and np.isfinite(hi)):
+        return None
+    return [float(lo), float(hi)]
+
+
+# ------------------------------------------------------------------ permutation test
+PERMUTATION_EXACT_MAX = 10_000  # relabellings enumerated exactly up to this many
+PERMUTATION_REPS = 10_000       # random relabellings beyond it
+PERMUTATION_SEED = 0
+
+
+def permutation_test(x: Sequence[float], y: Sequence[float], *,
+                     reps: int = PERMUTATION_REPS, seed: int = PERMUTATION_SEED,
+                     max_exact: int = PERMUTATION_EXACT_MAX) -> dict:
+    """Two-sided permutation test of the difference of means of two groups of runs, over the
+    relabellings of the seed labels (which runs are called x): every one of the C(n, n_x)
+    relabellings where there are at most ``max_exact`` (exact p: the share of relabellings whose
+    |difference| is at least the observed one, the observed labelling included), else ``reps``
+    uniformly random ones from ``numpy.random.default_rng(seed)`` (p = (1 + hits) / (1 +
+    reps)). Returns ``{"diff" (mean x − mean y), "p", "exact", "relabellings" (enumerated or
+    drawn), "min_p"}``; ``min_p`` is the smallest p the design allows: 2 / C(n, n_x) with equal
+    group sizes (a labelling and its swap have the same |difference|), else 1 / C(n, n_x), or
+    1 / (1 + reps) when drawn."""
+    import itertools
+    import math
+
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    nx, n = len(x), len(x) + len(y)
+    if nx == 0 or len(y) == 0:
+        raise ValueError("a permutation test needs at least one run on each side")
+    pooled = np.concatenate([x, y])
+    total = pooled.sum()
+    observed = float(x.mean() - y.mean())
+    tol = 1e-9 * max(1.0, abs(observed), float(np.abs(pooled).max()))
+    count = math.comb(n, nx)
+
+    def diffs(sums_x):
+        return sums_x / nx - (total - sums_x) / (n - nx)
+
+    if count <= max_exact:
+        idx = np.array(list(itertools.combinations(range(n), nx)))
+        d = diffs(pooled[idx].sum(axis=1))
+        p = float(np.mean(np.abs(d) >= abs(observed) - tol))
+        min_p = (2 if nx == n - nx else 1) / count
+        return {"diff": observed, "p": p, "exact": True, "relabellings": count, "min_p": min_p}
+    rng = np.random.default_rng(seed)
+    perms = np.argsort(rng.random((reps, n)), axis=1)[:, :nx]
+    d = diffs(pooled[perms].sum(axis=1))
+    hits = int(np.sum(np.abs(d) >= abs(observed) - tol))
+    return {"diff": observed, "p": (1 + hits) / (1 + reps), "exact": False,
+            "relabellings": reps, "min_p": 1 / (1 + reps)}
+
+
+def permutation_notes(tests: Iterable[tuple[int, int, dict]]) -> str:
+    """One sentence per design (n_x vs n_y runs) of the permutation tests shown: how many
+    relabellings there are and the smallest two-sided p they allow."""
+    import math
+
+    seen, out = set(), []
+    for nx, ny, t in tests:
+        key = (nx, ny, t["exact"], t["relabellings"])
+        if key in seen:
+            continue
+        seen.add(key)
+        if t["exact"]:
+            out.append(f"With {nx} vs {ny} runs there are C({nx + ny}, {nx}) = "
+                       f"{math.comb(nx + ny, nx)} relabellings of the seed labels, all "
+                       f"enumerated: the smallest possible two-sided p is {t['min_p']:.2f}.")
+        else:
+            out.append(f"With {nx} vs {ny} runs, {t['relabellings']} random relabellings (seed "
+                       f"{PERMUTATION_SEED}): the smallest possible p is {t['min_p']:.2g}.")
+    return " ".join(out)
+
+
+# ------------------------------------------------------------------ rliable, run as the unit
+def run_scores(agg: dict) -> dict[str, np.ndarray]:
+    """rliable's score matrices of one condition: per group, runs × 1, each run's level-mean
+    (mean over the condition's levels of its reported return), in return units."""
     _common_levels(agg, "score matrix")
-    pooled = np.concatenate([a["per_seed"] for a in agg.values()], axis=0)  # [N, L]
+    return {gid: a["per_seed"].mean(axis=1)[:, None] for gid, a in agg.items()}
+
+
+def normalised_scores(matrices: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Per group, runs × conditions, min-max normalised per condition (column) over every run of
+    every group (0 = the worst run on that condition, 1 = the best); a condition where every
+    run scored the same is 0.5."""
+    pooled = np.concatenate(list(matrices.values()), axis=0)
     lo, hi = pooled.min(axis=0), pooled.max(axis=0)
     span = hi - lo
-    out = {}
-    for gid, a in agg.items():
-        x = a["per_seed"]
-        out[gid] = np.where(span > 0, (x - lo) / np.where(span > 0, span, 1.0), 0.5)
-    return out
+    return {g: np.where(span > 0, (x - lo) / np.where(span > 0, span, 1.0), 0.5)
+            for g, x in matrices.items()}
+
+
+def _iqm(scores):
+    from rliable import metrics
+
+    return np.array([metrics.aggregate_iqm(scores)])
+
+
+def _poi(x, y):
+    from rliable import metrics
+
+    return np.array([metrics.probability_of_improvement(x, y)])
+
+
+def _pairs(agg: dict) -> list[tuple[str, str]]:
+    """(featured group, group of another method) pairs: SMERL against every other method."""
+    return [(x, y) for x in agg if agg[x].get("featured")
+            for y in agg if not agg[y].get("featured")]
 
 
 def rliable_statistics(agg: dict, *, reps: int = 2000, seed: int = 0) -> dict:
-    """Aggregate statistics by rliable (Agarwal et al. 2021) on ``normalised_scores``:
-    per group the IQM (``metrics.aggregate_iqm``) and, for every SMERL group against every group
-    of another method, the probability of improvement (``metrics.probability_of_improvement``),
-    each with a stratified bootstrap 95% CI (``library.get_interval_estimates``, percentile,
-    ``reps`` resamples of the runs within each level). rliable draws its resamples from numpy's
-    global generator: it is seeded with ``seed`` before each estimate and restored after, so
-    every number is reproducible and independent of the others.
+    """One condition's aggregate statistics by rliable (Agarwal et al. 2021), the run (seed) as
+    the unit: each group's score matrix is runs × 1, each run's level-mean (``run_scores``, in
+    return units). Per group the IQM (``metrics.aggregate_iqm``) and, for every SMERL group
+    against every group of another method, the probability of improvement
+    (``metrics.probability_of_improvement``: the share of (X run, Y run) pairs where X's
+    level-mean is the higher, ties ½), each with a percentile bootstrap 95% CI
+    (``library.get_interval_estimates``, ``reps`` resamples; with one task its stratified
+    bootstrap resamples whole runs, each group's on its own) where every group involved holds at
+    least two runs (else the interval is (nan, nan)); and for every such pair the exact
+    permutation test of the difference of mean level-means (``permutation_test``). rliable draws
+    its resamples from numpy's global generator: it is seeded with ``seed`` before each
+    estimate and restored after, so every number is reproducible and independent of the others.
     Returns ``{"iqm": {gid: (point, lo, hi)}, "poi": {(smerl gid, other gid): (point, lo, hi)},
-    "scores": {gid: [S, L]}, "reps": reps}``."""
+    "permutation": {(smerl gid, other gid): permutation_test's dict}, "scores": {gid: [S, 1]},
+    "reps": reps}``."""
     from absl import logging as absl_logging
     from rliable import library as rly
-    from rliable import metrics
 
-    scores = normalised_scores(agg)
+    scores = run_scores(agg)
 
     def estimate(data, func):
+        arrays = data if isinstance(data, list) else [data]
+        if min(len(x) for x in arrays) < 2:  # one run: the value, no interval
+            return float(func(*arrays)[0]), float("nan"), float("nan")
         state, verbosity = np.random.get_state(), absl_logging.get_verbosity()
         np.random.seed(seed)
         absl_logging.set_verbosity(absl_logging.WARNING)  # rliable logs a line per estimate
@@ -462,61 +745,197 @@ def rliable_statistics(agg: dict, *, reps: int = 2000, seed: int = 0) -> dict:
             absl_logging.set_verbosity(verbosity)
         return float(point["x"][0]), float(interval["x"][0, 0]), float(interval["x"][1, 0])
 
-    iqm = {gid: estimate(x, lambda s: np.array([metrics.aggregate_iqm(s)]))
-           for gid, x in scores.items()}
-    poi = {}
-    for x in agg:
-        if not agg[x].get("featured"):
+    iqm = {gid: estimate(x, _iqm) for gid, x in scores.items()}
+    poi, perm = {}, {}
+    for x, y in _pairs(agg):
+        poi[(x, y)] = estimate([scores[x], scores[y]], _poi)
+        perm[(x, y)] = permutation_test(scores[x][:, 0], scores[y][:, 0])
+    return {"iqm": iqm, "poi": poi, "permutation": perm, "scores": scores, "reps": reps}
+
+
+def _run_bootstrap(arrays: list[np.ndarray], func, *, reps: int, seed: int,
+                   level: float = 0.95) -> tuple[float, float, float]:
+    """(point, lo, hi) of ``func(*arrays)`` with a percentile bootstrap CI resampling whole rows
+    (runs, every column of a run together), each array's on its own: arch's IIDBootstrap (one
+    array) or IndependentSamplesBootstrap, the classes rliable's bootstraps derive from. With an
+    array of one row the interval is (nan, nan)."""
+    from arch.bootstrap import IIDBootstrap, IndependentSamplesBootstrap
+
+    point = float(func(*arrays)[0])
+    if min(len(a) for a in arrays) < 2:
+        return point, float("nan"), float("nan")
+    cls = IIDBootstrap if len(arrays) == 1 else IndependentSamplesBootstrap
+    ci = cls(*arrays, seed=seed).conf_int(func, reps=reps, method="percentile", size=level)
+    return point, float(ci[0, 0]), float(ci[1, 0])
+
+
+def condition_statistics(runs: Iterable[dict], task: str, conditions: Sequence[str], *,
+                         reps: int = 2000, seed: int = 0) -> dict | None:
+    """The task's aggregate over its conditions, the run as the unit: per group evaluated on
+    every condition, a score matrix of runs (the seeds evaluated on every condition) ×
+    conditions, each a run's level-mean on the condition, min-max normalised per condition over
+    every run of every group (``normalised_scores``). rliable's IQM and probability of
+    improvement of every SMERL group over every group of another method, with percentile
+    bootstrap 95% CIs that resample whole runs (``_run_bootstrap``: rliable's own stratified
+    bootstrap would resample the runs independently per condition, splitting a run's
+    conditions), and the permutation test of each pair on the runs' mean normalised score over
+    the conditions. None with fewer than two conditions or two groups. Returns ``{"conditions",
+    "groups" {gid: agg entry of the first condition}, "seeds" {gid: [S]}, "raw" {gid: [S, C]},
+    "scores" {gid: [S, C]}, "iqm", "poi", "permutation", "reps"}``."""
+    runs = list(runs)
+    conditions = list(conditions)
+    if len(conditions) < 2:
+        return None
+    aggs = {c: aggregate(runs, task, c) for c in conditions}
+    gids = [g for g in aggs[conditions[0]] if all(g in aggs[c] for c in conditions)]
+    seeds, raw = {}, {}
+    for g in gids:
+        common = set.intersection(*(set(aggs[c][g]["seeds"]) for c in conditions))
+        ss = sorted(common)
+        if not ss:
             continue
-        for y in agg:
-            if not agg[y].get("featured"):
-                poi[(x, y)] = estimate([scores[x], scores[y]], lambda a, b: np.array(
-                    [metrics.probability_of_improvement(a, b)]))
-    return {"iqm": iqm, "poi": poi, "scores": scores, "reps": reps}
+        seeds[g] = ss
+        raw[g] = np.array([[aggs[c][g]["per_seed"][aggs[c][g]["seeds"].index(s)].mean()
+                            for c in conditions] for s in ss])
+    if len(raw) < 2:
+        return None
+    groups = {g: aggs[conditions[0]][g] for g in raw}
+    scores = normalised_scores(raw)
+    iqm = {g: _run_bootstrap([x], _iqm, reps=reps, seed=seed) for g, x in scores.items()}
+    poi, perm = {}, {}
+    for x, y in _pairs(groups):
+        poi[(x, y)] = _run_bootstrap([scores[x], scores[y]], _poi, reps=reps, seed=seed)
+        perm[(x, y)] = permutation_test(scores[x].mean(axis=1), scores[y].mean(axis=1))
+    return {"conditions": conditions, "groups": groups, "seeds": seeds, "raw": raw,
+            "scores": scores, "iqm": iqm, "poi": poi, "permutation": perm, "reps": reps}
+
+
+# ------------------------------------------------------------------ tables and JSON
+def _iqm_trim_note(ns: Iterable[int]) -> str:
+    """What rliable's IQM (scipy's 25% trimmed mean) trims at these matrix sizes."""
+    small = sorted({n for n in ns if int(0.25 * n) == 0})
+    if not small:
+        return ""
+    return (f" With n = {' or '.join(map(str, small))} runs the 25% trimmed mean trims "
+            "nothing: the IQM is their mean.")
+
+
+def _poi_rows(agg_like: dict, stats: dict, diff_fmt: str = ".1f") -> list[str]:
+    lines = ["", "| X | Y | P(X > Y) [95% CI] | mean X − mean Y | permutation p (two-sided) |",
+             "|---|---|---|---|---|"]
+    for (x, y), (p, lo, hi) in stats["poi"].items():
+        t = stats["permutation"][(x, y)]
+        kind = (f"exact, {t['relabellings']} relabellings" if t["exact"]
+                else f"{t['relabellings']} random relabellings")
+        lines.append(f"| {shown_label(agg_like[x])} | {shown_label(agg_like[y])} | "
+                     f"{_interval(p, lo, hi, '.3f')} | {t['diff']:{diff_fmt}} | "
+                     f"{t['p']:.3f} ({kind}) |")
+    return lines
 
 
 def aggregate_tables(agg: dict, task: str, perturbation: str, stats: dict | None) -> str:
-    """Markdown: level-means with CIs and mean ranks, the per-level rank table, rliable's IQM
-    and probability of improvement (``stats`` from ``rliable_statistics``; None leaves them out)."""
+    """Markdown: level-means with CIs and mean ranks, the per-level rank table, each run's
+    level-mean with its gate health, rliable's IQM and probability of improvement with the
+    permutation p (``stats`` from ``rliable_statistics``; None leaves them out)."""
     gids = list(agg)
     lm, rt = level_means(agg), rank_table(agg)
     title = f"{task} + {condition_label(perturbation)}"
+    ns = [len(agg[g]["seeds"]) for g in gids]
+    notes = interval_notes(ns, short=True)
     lines = [f"### {title}: level-mean and ranks", "",
-             "level-mean: per seed, the mean over the levels of the reported return; mean over "
-             "seeds [bootstrap 95% CI over seeds]. rank: per level, groups ranked by their mean "
-             "over seeds (1 = best; ties share their mean rank)", "",
-             "| method | seeds | level-mean [95% CI] | mean rank |", "|---|---|---|---|"]
+             "level-mean: a run's score on the condition, the mean over the levels of its "
+             "reported return; mean over runs [percentile bootstrap 95% CI resampling whole "
+             "runs]. rank: per level, groups ranked by their mean over runs (1 = best; ties "
+             "share their mean rank)." + (f" {notes}" if notes else ""), "",
+             "| method | runs | level-mean [95% CI] | mean rank |", "|---|---|---|---|"]
     for k, g in enumerate(gids):
         m = lm[g]
-        lines.append(f"| {agg[g]['label']} | {len(agg[g]['seeds'])} | {m['mean']:.1f} "
-                     f"[{m['ci_lo']:.1f}, {m['ci_hi']:.1f}] | {rt['mean_rank'][k]:.2f} |")
-    lines += ["", "| level | " + " | ".join(agg[g]["label"] for g in gids) + " |",
+        lines.append(f"| {shown_label(agg[g])} | {len(agg[g]['seeds'])} | "
+                     f"{_interval(m['mean'], m['ci_lo'], m['ci_hi'])} | "
+                     f"{rt['mean_rank'][k]:.2f} |")
+    lines += ["", "| level | " + " | ".join(shown_label(agg[g]) for g in gids) + " |",
               "|---|" + "---|" * len(gids)]
     for j, lv in enumerate(rt["levels"]):
         lines.append(f"| {lv:g} | " + " | ".join(f"{x:g}" for x in rt["ranks"][j]) + " |")
     lines.append("| mean rank | " + " | ".join(f"{x:.2f}" for x in rt["mean_rank"]) + " |")
+    lines += ["", f"### {title}: per run", "",
+              "each run's level-mean; for runs with SMERL's gate, the share of its training "
+              "episodes whose own task return is at or above the threshold (over the last 20% "
+              "of env steps / the whole run). A run whose gate never opened stays in every mean.",
+              "", "| method | seed | run | level-mean | ≥ threshold (last 20% / whole run) | "
+              "note |", "|---|---|---|---|---|---|"]
+    for g in gids:
+        a = agg[g]
+        for k, seed in enumerate(a["seeds"]):
+            health = a["gate"][k]
+            last, whole = _gate_cells(health)
+            note = GATE_NEVER_OPENED if seed in a["never_opened"] else ""
+            lines.append(f"| {a['label']} | {seed} | {a['run_labels'][k]} | "
+                         f"{lm[g]['per_seed'][k]:.1f} | "
+                         f"{f'{last} / {whole}' if health is not None else '—'} | {note} |")
     if stats is not None:
-        n_levels = len(rt["levels"])
-        lines += ["", f"### {title}: aggregate statistics (rliable)", "",
-                  "scores: runs × levels of the reported return, min-max normalised per level "
-                  "over every run of every method (0 = worst run, 1 = best); IQM and probability "
-                  f"of improvement with stratified bootstrap 95% CIs ({stats['reps']} resamples "
-                  "of the runs within each level)", "",
-                  "| method | runs × levels | IQM [95% CI] |", "|---|---|---|"]
+        tests = [(len(agg[x]["seeds"]), len(agg[y]["seeds"]), t)
+                 for (x, y), t in stats["permutation"].items()]
+        lines += ["", f"### {title}: aggregate statistics (rliable), the run as the unit", "",
+                  "scores: per method a matrix of runs × 1, each run's level-mean in return "
+                  "units (no normalisation). IQM: rliable's aggregate_iqm." + _iqm_trim_note(ns)
+                  + " P(X > Y): rliable's probability_of_improvement, the share of (X run, Y run) "
+                  "pairs where X's level-mean is the higher (ties ½). 95% CIs: rliable's "
+                  f"percentile bootstrap ({stats['reps']} resamples of whole runs, each method's "
+                  "on its own). permutation p: two-sided test of mean X − mean Y over "
+                  "relabellings of the seed labels. " + permutation_notes(tests)
+                  + (f" {notes}" if notes else ""), "",
+                  "| method | runs | IQM [95% CI] |", "|---|---|---|"]
         for g in gids:
             p, lo, hi = stats["iqm"][g]
-            lines.append(f"| {agg[g]['label']} | {len(agg[g]['seeds'])} × {n_levels} | "
-                         f"{p:.3f} [{lo:.3f}, {hi:.3f}] |")
+            lines.append(f"| {shown_label(agg[g])} | {len(agg[g]['seeds'])} | "
+                         f"{_interval(p, lo, hi)} |")
         if stats["poi"]:
-            lines += ["", "| P(X > Y) | X | Y | [95% CI] |", "|---|---|---|---|"]
-            for (x, y), (p, lo, hi) in stats["poi"].items():
-                lines.append(f"| {p:.3f} | {agg[x]['label']} | {agg[y]['label']} | "
-                             f"[{lo:.3f}, {hi:.3f}] |")
+            lines += _poi_rows(agg, stats)
     return "\n".join(lines) + "\n"
 
 
+def condition_tables(cross: dict, task: str) -> str:
+    """Markdown of ``condition_statistics``: IQM per group and P(SMERL > X) with the
+    permutation p, over the task's conditions."""
+    groups, conds = cross["groups"], cross["conditions"]
+    ns = [len(s) for s in cross["seeds"].values()]
+    notes = interval_notes(ns, short=True)
+    tests = [(len(cross["seeds"][x]), len(cross["seeds"][y]), t)
+             for (x, y), t in cross["permutation"].items()]
+    lines = [f"### {task}: over the conditions ({', '.join(map(condition_label, conds))}), the "
+             "run as the unit", "",
+             f"scores: per method a matrix of runs × {len(conds)} conditions, each a run's "
+             "level-mean on the condition, min-max normalised per condition over every run of "
+             "every method here (0 = the lowest run on that condition, 1 = the highest; 0.5 "
+             "where all are equal); only methods evaluated on every condition, and their runs "
+             "evaluated on every condition. IQM (rliable's aggregate_iqm over runs × "
+             "conditions) and P(X > Y) (rliable's probability_of_improvement: per condition the "
+             "share of (X run, Y run) pairs where X is higher, ties ½, averaged over the "
+             "conditions) with percentile bootstrap 95% CIs resampling whole runs (all "
+             f"conditions of a run together; {cross['reps']} resamples, arch's bootstrap that "
+             "rliable's derives from: rliable's stratified bootstrap would resample runs "
+             "independently per condition). permutation p: two-sided test on each run's mean "
+             "normalised score over the conditions. " + permutation_notes(tests)
+             + (f" {notes}" if notes else ""), "",
+             "| method | runs × conditions | IQM [95% CI] |", "|---|---|---|"]
+    for g, a in groups.items():
+        p, lo, hi = cross["iqm"][g]
+        lines.append(f"| {shown_label(a)} | {len(cross['seeds'][g])} × {len(conds)} | "
+                     f"{_interval(p, lo, hi, '.3f')} |")
+    if cross["poi"]:
+        lines += _poi_rows(groups, cross, ".3f")
+    return "\n".join(lines) + "\n"
+
+
+def _permutation_json(t: dict) -> dict:
+    return {"diff": t["diff"], "p": t["p"], "exact": t["exact"],
+            "relabellings": t["relabellings"], "min_p": t["min_p"]}
+
+
 def aggregate_json(agg: dict, stats: dict | None) -> dict:
-    """The numbers of ``aggregate_tables`` as JSON (what ``aggregate_<task>_<cond>.json`` holds)."""
+    """The numbers of ``aggregate_tables`` as JSON (what ``aggregate_<task>_<cond>.json`` holds);
+    an interval that needs more runs than a group has is null."""
     lm, rt = level_means(agg), rank_table(agg)
     groups = []
     for k, g in enumerate(agg):
@@ -525,20 +944,44 @@ def aggregate_json(agg: dict, stats: dict | None) -> dict:
                  "seeds": a["seeds"], "workdirs": a["workdirs"],
                  "reported_return": a["per_seed"].tolist(), "mean": a["mean"].tolist(),
                  "level_mean": {"per_seed": lm[g]["per_seed"].tolist(), "mean": lm[g]["mean"],
-                                "ci95": [lm[g]["ci_lo"], lm[g]["ci_hi"]]},
+                                "ci95": _json_ci(lm[g]["ci_lo"], lm[g]["ci_hi"])},
+                 "gate": [None if h is None else dict(h) for h in a["gate"]],
+                 "gate_never_opened": a["never_opened"],
                  "ranks": rt["ranks"][:, k].tolist(), "mean_rank": float(rt["mean_rank"][k])}
         if stats is not None:
             p, lo, hi = stats["iqm"][g]
-            entry["normalised_scores"] = stats["scores"][g].tolist()
-            entry["iqm"] = {"point": p, "ci95": [lo, hi]}
+            entry["scores"] = stats["scores"][g].tolist()
+            entry["iqm"] = {"point": p, "ci95": _json_ci(lo, hi)}
         groups.append(entry)
     out = {"levels": rt["levels"], "groups": groups}
     if stats is not None:
-        out["rliable"] = {"reps": stats["reps"], "normalisation": "min-max per level over "
-                          "every run of every group", "probability_of_improvement": [
-                              {"x": x, "y": y, "point": p, "ci95": [lo, hi]}
-                              for (x, y), (p, lo, hi) in stats["poi"].items()]}
+        out["rliable"] = {
+            "reps": stats["reps"], "unit": "run (seed)",
+            "scores": "runs × 1: each run's level-mean, return units, no normalisation",
+            "probability_of_improvement": [
+                {"x": x, "y": y, "point": p, "ci95": _json_ci(lo, hi),
+                 "permutation": _permutation_json(stats["permutation"][(x, y)])}
+                for (x, y), (p, lo, hi) in stats["poi"].items()]}
     return out
+
+
+def condition_json(cross: dict) -> dict:
+    """The numbers of ``condition_tables`` as JSON (``aggregate_<task>.json``)."""
+    return {
+        "conditions": cross["conditions"], "reps": cross["reps"], "unit": "run (seed)",
+        "scores": "runs × conditions: each run's level-mean per condition, min-max normalised "
+                  "per condition over every run of every group; CIs resample whole runs",
+        "groups": [{"id": g, "label": a["label"], "method": a["method"],
+                    "seeds": cross["seeds"][g], "gate_never_opened": a["never_opened"],
+                    "level_means": cross["raw"][g].tolist(),
+                    "scores": cross["scores"][g].tolist(),
+                    "iqm": {"point": cross["iqm"][g][0],
+                            "ci95": _json_ci(*cross["iqm"][g][1:])}}
+                   for g, a in cross["groups"].items()],
+        "probability_of_improvement": [
+            {"x": x, "y": y, "point": p, "ci95": _json_ci(lo, hi),
+             "permutation": _permutation_json(cross["permutation"][(x, y)])}
+            for (x, y), (p, lo, hi) in cross["poi"].items()]}
 
 
 def _style(agg: dict, gid: str) -> dict:
@@ -580,16 +1023,18 @@ def robustness_table(agg: dict, task: str, perturbation: str, costs=None, eps=No
     extra = costs is not None
     cost_head = (" passing cost" + (" (ε)" if eps else "") + " |") if extra else ""
     head = "| level |" + cost_head + " " + " | ".join(
-        f"{agg[m]['label']} (n={len(agg[m]['seeds'])})" for m in methods) + " |"
+        shown_label(agg[m], n=True) for m in methods) + " |"
+    notes = interval_notes(len(agg[m]["seeds"]) for m in methods)
     lines = [f"### {task} + {condition_label(perturbation)}: reported return of the selected "
              "latent",
-             "", "mean over seeds [bootstrap 95% CI]"
+             "", "mean over runs [percentile bootstrap 95% CI over runs, per level]"
              + ("; passing cost: the exact return a policy loses in the training task to pass "
                 "the level untouched" + (f", in units of ε = {eps[0]:.3f}" if eps else "")
-                if extra else ""), "", head,
+                if extra else "") + (f". {notes}" if notes else ""), "", head,
              "|---|" + ("---|" if extra else "") + "---|" * len(methods)]
     for j, lv in enumerate(levels):
-        cells = [f"{agg[m]['mean'][j]:.1f} [{agg[m]['ci_lo'][j]:.1f}, {agg[m]['ci_hi'][j]:.1f}]"
+        cells = [_interval(agg[m]["mean"][j], *((agg[m]["ci_lo"][j], agg[m]["ci_hi"][j])
+                                                 if len(agg[m]["seeds"]) >= 2 else (None, None)))
                  for m in methods]
         cost = ""
         if extra:
@@ -599,13 +1044,26 @@ def robustness_table(agg: dict, task: str, perturbation: str, costs=None, eps=No
 
 
 def _curves(ax, agg: dict, x=None) -> None:
-    """Each group's mean over seeds against the levels (or ``x``), with a ±0.5·std band."""
+    """Each group's mean over runs against the levels (or ``x``), bold, with a ±0.5·std band,
+    and beside it each run's own curve, thin (dotted for a run whose gate never opened)."""
+    never = False
     for m in agg:
         a = agg[m]
         xs = np.asarray(a["levels"] if x is None else x)
-        (line,) = ax.plot(xs, a["mean"], label=a["label"], **_style(agg, m))
-        ax.fill_between(xs, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.25,
-                        color=line.get_color())
+        style = _style(agg, m)
+        style.setdefault("linewidth", 2.2)
+        (line,) = ax.plot(xs, a["mean"], label=shown_label(a, n=True), zorder=3, **style)
+        ax.fill_between(xs, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"], alpha=0.15,
+                        color=line.get_color(), zorder=1)
+        for seed, row in zip(a["seeds"], a["per_seed"], strict=True):
+            shut = seed in a.get("never_opened", [])
+            never |= shut
+            ax.plot(xs, row, color=line.get_color(), linewidth=0.7, alpha=0.5, zorder=2,
+                    linestyle=":" if shut else "-")
+    ax.plot([], [], color="0.4", linewidth=0.7, label="thin: each run (seed); bold: mean")
+    if never:
+        ax.plot([], [], color="0.4", linewidth=0.7, linestyle=":",
+                label=f"dotted: {GATE_NEVER_OPENED}")
 
 
 def _save_curves(fig, ax, title: str, path: str, legend_size: int) -> str:
@@ -614,7 +1072,7 @@ def _save_curves(fig, ax, title: str, path: str, legend_size: int) -> str:
 
     ax.set_ylabel("episode return (selected latent)")
     ax.set_title(title)
-    ax.legend(fontsize=legend_size)
+    ax.legend(fontsize=legend_size, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
@@ -630,7 +1088,7 @@ def passing_cost_plot(agg: dict, task: str, perturbation: str, costs, eps, path:
     import matplotlib.pyplot as plt
 
     unit = eps[0] if eps else 1.0
-    fig, ax = plt.subplots(figsize=(6.5, 4))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     _curves(ax, agg, np.asarray(costs) / unit)
     if eps:
         ax.axvline(1.0, color="gray", linestyle="--", label="cost = ε (ε-ball edge)")
@@ -645,7 +1103,7 @@ def robustness_plot(agg: dict, task: str, perturbation: str, path: str) -> str:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = plt.subplots(figsize=(10, 4.5))
     _curves(ax, agg)
     ax.set_xlabel(_xlabel(agg, perturbation))
     return _save_curves(fig, ax, f"{task} + {condition_label(perturbation)}", path, 8)
@@ -741,8 +1199,10 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
                 for g in sorted(gids, key=lambda g: _sort_value(mine[g]["identity"][key])):
                     a = mine[g]
                     x = np.asarray(a["levels"])
+                    note = "; ".join([f"n={len(a['seeds'])}"]
+                                     + ([_gate_note(a)] if _gate_note(a) else []))
                     (line,) = ax.plot(x, a["mean"], marker="o", label=(
-                        f"{name}={format_value(a['identity'][key])} (n={len(a['seeds'])})"))
+                        f"{name}={format_value(a['identity'][key])} ({note})"))
                     ax.fill_between(x, a["mean"] - 0.5 * a["std"], a["mean"] + 0.5 * a["std"],
                                     alpha=0.2, color=line.get_color())
                 fixed = ", ".join(
@@ -822,52 +1282,26 @@ def paths_plot(run: dict, path: str) -> str | None:
 
 def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, list[str]]:
     """Writes every table and figure the runs support; returns {"png": [...], "md": [...],
-    "json": [...]}. ``reps``: rliable's bootstrap resamples per estimate."""
+    "json": [...]}. ``reps``: the bootstrap resamples of each rliable estimate."""
     os.makedirs(out, exist_ok=True)
     written: dict[str, list[str]] = {"png": [], "md": [], "json": []}
-    tasks_perts = sorted({(r["task"], p) for r in runs for p in r["evals"]})
-    md = ["# SMERL report", ""]
-    for task, pert in tasks_perts:
-        agg = aggregate(runs, task, pert)
-        _common_levels(agg, f"{task} + {condition_label(pert)}")
-        costs = passing_costs(runs, task, pert)
-        eps = epsilon(runs, task) if costs is not None else None
-        md.append(robustness_table(agg, task, pert, costs, eps))
-        # rliable's bootstrap resamples runs: with one run in a group its CI is the point
-        # itself, so the statistics need two seeds per group (and cost ~20 s an estimate)
-        enough = min(len(a["seeds"]) for a in agg.values()) >= 2
-        stats = rliable_statistics(agg, reps=reps) if enough else None
-        md.append(aggregate_tables(agg, task, pert, stats))
-        if not enough:
-            md.append("(rliable's IQM and probability of improvement are left out: they need "
-                      "at least two seeds per group.)\n")
-        p = os.path.join(out, f"aggregate_{task}_{pert}.json")
-        with open(p, "w") as f:
-            json.dump(aggregate_json(agg, stats), f, indent=1)
-        written["json"].append(p)
-        written["png"].append(robustness_plot(agg, task, pert,
-                                              os.path.join(out, f"robustness_{task}_{pert}.png")))
-        sub_path = os.path.join(out, f"suboptimality_{task}_{pert}.png")
-        if costs is not None:
-            sub = passing_cost_plot(agg, task, pert, costs, eps, sub_path)
-        else:
-            sub = suboptimality_plot(runs, task, pert, sub_path)
-        if sub:
-            written["png"].append(sub)
-        written["png"].extend(sensitivity_plots(runs, task, pert, out))
-        for r in runs:
-            if r["task"] == task and pert in r["evals"] and r.get("latent_tables", True):
-                table = latent_table(r, pert)
-                p = os.path.join(out, f"latents_{task}_{pert}_{r['label']}.md")
-                with open(p, "w") as f:
-                    f.write(table)
-                written["md"].append(p)
-        # Tables 4-5 in the summary: each SMERL group's lowest seed (seed 0 where it ran)
-        for a in agg.values():
-            if a.get("featured"):
-                first = a["workdirs"][int(np.argmin(a["seeds"]))]
-                md.append(latent_table(next(r for r in runs if r["workdir"] == first), pert))
-    if any(r.get("final") for r in runs):
+    md = ["# SMERL report", "",
+          "The unit of every statistic is the run (seed): a run's score on a condition is its "
+          "level-mean (the mean over the condition's levels of its reported return); every "
+          "interval resamples whole runs; SMERL is compared with each other method by the "
+          "probability of improvement and an exact permutation test over the seed labels.", ""]
+    for task in sorted({r["task"] for r in runs}):
+        perts = sorted({p for r in runs if r["task"] == task for p in r["evals"]})
+        for pert in perts:
+            _report_condition(runs, task, pert, out, md, written, reps)
+        cross = condition_statistics(runs, task, perts, reps=reps)
+        if cross is not None:
+            md.append(condition_tables(cross, task))
+            p = os.path.join(out, f"aggregate_{task}.json")
+            with open(p, "w") as f:
+                json.dump(condition_json(cross), f, indent=1)
+            written["json"].append(p)
+    if any(r.get("final") or r.get("training") for r in runs):
         md.append(run_summary_table(runs))
     for r in runs:
         p = paths_plot(r, os.path.join(out, f"paths_{r['task']}_{r['label']}.png"))
@@ -878,3 +1312,40 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
         f.write("\n".join(md))
     written["md"].insert(0, summary)
     return written
+
+
+def _report_condition(runs, task, pert, out, md, written, reps) -> None:
+    """One condition's tables (into ``md``), JSON and figures (into ``written``)."""
+    agg = aggregate(runs, task, pert)
+    _common_levels(agg, f"{task} + {condition_label(pert)}")
+    costs = passing_costs(runs, task, pert)
+    eps = epsilon(runs, task) if costs is not None else None
+    md.append(robustness_table(agg, task, pert, costs, eps))
+    stats = rliable_statistics(agg, reps=reps)
+    md.append(aggregate_tables(agg, task, pert, stats))
+    p = os.path.join(out, f"aggregate_{task}_{pert}.json")
+    with open(p, "w") as f:
+        json.dump(aggregate_json(agg, stats), f, indent=1)
+    written["json"].append(p)
+    written["png"].append(robustness_plot(agg, task, pert,
+                                          os.path.join(out, f"robustness_{task}_{pert}.png")))
+    sub_path = os.path.join(out, f"suboptimality_{task}_{pert}.png")
+    if costs is not None:
+        sub = passing_cost_plot(agg, task, pert, costs, eps, sub_path)
+    else:
+        sub = suboptimality_plot(runs, task, pert, sub_path)
+    if sub:
+        written["png"].append(sub)
+    written["png"].extend(sensitivity_plots(runs, task, pert, out))
+    for r in runs:
+        if r["task"] == task and pert in r["evals"] and r.get("latent_tables", True):
+            table = latent_table(r, pert)
+            p = os.path.join(out, f"latents_{task}_{pert}_{r['label']}.md")
+            with open(p, "w") as f:
+                f.write(table)
+            written["md"].append(p)
+    # Tables 4-5 in the summary: each SMERL group's lowest seed (seed 0 where it ran)
+    for a in agg.values():
+        if a.get("featured"):
+            first = a["workdirs"][int(np.argmin(a["seeds"]))]
+            md.append(latent_table(next(r for r in runs if r["workdir"] == first), pert))

@@ -317,7 +317,11 @@ def test_rank_table_and_level_means(tmp_path):
     assert "| mean rank | 2.17 | 2.17 | 1.67 |" in table
 
 
-def test_iqm_and_probability_of_improvement_are_rliables(tmp_path):
+def test_iqm_and_probability_of_improvement_are_rliables_on_run_level_means(tmp_path):
+    """rliable's IQM and P(X > Y) take runs as runs: per condition a runs × 1 matrix of the
+    runs' level-means (not runs × levels, which would let the bootstrap resample seeds
+    independently at each level), and the report carries the same numbers with the
+    permutation p beside each P(X > Y)."""
     from rliable import library as rly
     from rliable import metrics
 
@@ -327,53 +331,36 @@ def test_iqm_and_probability_of_improvement_are_rliables(tmp_path):
     specs = [(f"{m}-s{s}", m, s, rows[s], {}) for m, rows in
              (("smerl", smerl), ("sac", sac), ("sac_k", sac_k)) for s in range(3)]
     agg = report.aggregate(_records(tmp_path, specs), "cheetah_goal", "obstacle")
-    scores = report.normalised_scores(agg)
-    # min-max per level over all nine runs: level minima 0, 0, 0; maxima 12, 25, 40
-    span = np.array([12.0, 25.0, 40.0])
-    np.testing.assert_allclose(scores["smerl"], np.array(smerl) / span)
-    np.testing.assert_allclose(scores["sac"], np.array(sac) / span)
+    scores = report.run_scores(agg)
+    np.testing.assert_allclose(scores["smerl"], [[20.0], [21.0], [22.0]])
+    np.testing.assert_allclose(scores["sac_k"], [[11 / 3], [35 / 3], [40 / 3]])
     stats = report.rliable_statistics(agg, reps=300, seed=3)
-    assert set(stats["poi"]) == {("smerl", "sac"), ("smerl", "sac_k")}
-    # SMERL beats every SAC run at every level: P = 1, and so in every resample
+    assert set(stats["poi"]) == set(stats["permutation"]) == {("smerl", "sac"),
+                                                              ("smerl", "sac_k")}
+    # every SMERL run's level-mean beats every SAC and SAC-K run's: P = 1 in every resample
     assert stats["poi"][("smerl", "sac")] == (1.0, 1.0, 1.0)
-    # IQM by hand: the middle five of SMERL's nine normalised scores (scipy trims 2 per end)
-    assert stats["iqm"]["smerl"][0] == pytest.approx(np.sort(scores["smerl"].ravel())[2:7].mean())
+    assert stats["poi"][("smerl", "sac_k")] == (1.0, 1.0, 1.0)
     for gid, x in scores.items():  # every number is rliable's own, with the same resamples
         np.random.seed(3)
         point, ci = rly.get_interval_estimates(
             {gid: x}, lambda s: np.array([metrics.aggregate_iqm(s)]), reps=300)
         assert stats["iqm"][gid] == pytest.approx((point[gid][0], ci[gid][0, 0], ci[gid][1, 0]))
-    np.random.seed(3)
-    point, ci = rly.get_interval_estimates(
-        {"p": [scores["smerl"], scores["sac_k"]]},
-        lambda x, y: np.array([metrics.probability_of_improvement(x, y)]), reps=300)
-    assert stats["poi"][("smerl", "sac_k")] == pytest.approx(
-        (point["p"][0], ci["p"][0, 0], ci["p"][1, 0]))
-    # by hand, pairs of runs per level: level 0, SMERL's 10 loses to sac_k's 11 and its 11
-    # ties it (counted ½), the other 7 pairs win: 7.5/9; levels 1 and 2, every SMERL run loses
-    # only to sac_k's 25 (40): 6/9 each
-    assert point["p"][0] == pytest.approx((7.5 / 9 + 6 / 9 + 6 / 9) / 3)
-    # reproducible, and numpy's global generator is left as it was
-    state = np.random.get_state()[1].copy()
-    assert report.rliable_statistics(agg, reps=300, seed=3)["iqm"] == stats["iqm"]
-    np.testing.assert_array_equal(np.random.get_state()[1], state)
-    # a level where every run scored the same carries 0.5 for all
-    flat = report.aggregate(_records(tmp_path / "flat", [
-        ("smerl-s0", "smerl", 0, [1.0, 1.0, 1.0], {}), ("sac-s0", "sac", 0, [1.0, 0.0, 2.0], {})]),
-        "cheetah_goal", "obstacle")
-    np.testing.assert_allclose(report.normalised_scores(flat)["smerl"], [[0.5, 1.0, 0.0]])
     # the report carries the same numbers
     written = report.make_report(_records(tmp_path / "again", specs), str(tmp_path / "out"),
                                  reps=300)
     data = json.load(open(tmp_path / "out" / "aggregate_cheetah_goal_obstacle.json"))
     assert str(tmp_path / "out" / "aggregate_cheetah_goal_obstacle.json") in written["json"]
     by_id = {g["id"]: g for g in data["groups"]}
+    assert by_id["smerl"]["scores"] == [[20.0], [21.0], [22.0]]
     assert by_id["smerl"]["iqm"]["point"] == pytest.approx(stats["iqm"]["smerl"][0])
     assert by_id["smerl"]["iqm"]["ci95"] == pytest.approx(list(stats["iqm"]["smerl"][1:]))
     poi = {(p["x"], p["y"]): p for p in data["rliable"]["probability_of_improvement"]}
     assert poi[("smerl", "sac")]["point"] == 1.0
+    assert poi[("smerl", "sac")]["permutation"]["p"] == pytest.approx(0.1)
     text = open(tmp_path / "out" / "report.md").read()
-    assert "| 1.000 | SMERL | SAC (1 Policy) | [1.000, 1.000] |" in text
+    assert ("| SMERL | SAC (1 Policy) | 1.000 [1.000, 1.000] | 20.0 | 0.100 (exact, 20 "
+            "relabellings) |") in text
+    assert "smallest possible two-sided p is 0.10" in text
 
 
 def test_figure7_is_drawn_for_sac_diayn_alpha_sweeps(tmp_path):
