@@ -201,7 +201,8 @@ def training_summary(metrics_csv: str, last_fraction: float = 0.2,
         if float(r["env_steps"]) > since:
             gate = r.get("gate_open", "")
             per[int(r.get("latent") or 0)].append(
-                (ret, float(gate) if gate not in ("", "nan") else np.nan))
+                (ret, float(gate) if gate not in ("", "nan") else np.nan,
+                 _number(r.get("episode_length"))))
     health = None
     if over:
         over_a, recent_a = np.array(over), np.array(recent)
@@ -213,8 +214,48 @@ def training_summary(metrics_csv: str, last_fraction: float = 0.2,
     return {"since_env_steps": since, "gate": health, "latents": {
         z: {"episodes": len(v), "mean_return": float(np.mean([x[0] for x in v])),
             "gate_open_fraction": float(np.nanmean([x[1] for x in v]))
-            if not all(np.isnan(x[1]) for x in v) else None}
+            if not all(np.isnan(x[1]) for x in v) else None,
+            "mean_length": float(np.nanmean([x[2] for x in v]))
+            if not all(np.isnan(x[2]) for x in v) else None}
         for z, v in sorted(per.items())}}
+
+
+def mean_episode_length(record: dict) -> float | None:
+    """The run's mean training-episode length (control steps) over the last 20% of env steps,
+    every latent's episodes weighted by their count: how long the task lasts for its policy (a
+    perturbation window that opens at step 10 acts on most of a 500-step episode, on half of a
+    20-step sprint). None where metrics.csv has no episode lengths."""
+    lat = (record.get("training") or {}).get("latents") or {}
+    pairs = [(t["episodes"], t["mean_length"]) for t in lat.values()
+             if t.get("mean_length") is not None]
+    if not pairs:
+        return None
+    n = sum(c for c, _ in pairs)
+    return float(sum(c * m for c, m in pairs) / n) if n else None
+
+
+def episode_length_table(runs: Iterable[dict]) -> str:
+    """Per run group (``run_groups``: a method at one config): the mean training-episode length
+    on the training task (last 20% of env steps), over its runs and per run; "" where no run
+    has episode lengths."""
+    runs = list(runs)
+    lines = []
+    for task in sorted({r["task"] for r in runs}):
+        for g in run_groups(runs, task):
+            values = [(r["label"], mean_episode_length(r)) for r in g["runs"]]
+            values = [(label, v) for label, v in values if v is not None]
+            if values:
+                per_run = ", ".join(f"{label} {v:.0f}" for label, v in values)
+                lines.append(f"| {task} | {g['label']} | {np.mean([v for _, v in values]):.1f} "
+                             f"| {per_run} |")
+    if not lines:
+        return ""
+    return "\n".join([
+        "### Episode length on the training task", "",
+        "Mean length (control steps) of the training episodes in the last 20% of env steps, per "
+        "method over its runs and per run: the force pulse and the motor failures start at step "
+        "10, so a short episode leaves them little to act on.", "",
+        "| task | method | mean length | per run |", "|---|---|---|---|", *lines]) + "\n"
 
 
 # How a run whose gate never opened is marked in every table and legend: no training episode
@@ -262,8 +303,9 @@ def run_summary_table(runs: Iterable[dict]) -> str:
              "share whose own task return is at or above the threshold, for runs with SMERL's "
              f"gate. A gated run none of whose training episodes reached the threshold is "
              f"marked \"{GATE_NEVER_OPENED}\": its diversity reward was zero throughout.",
+             " len: mean length (control steps) of those training episodes.",
              "", "| run | threshold | ≥ threshold (last 20% / whole run) | latent | det. | "
-             "stoch. | train | gate |", "|---|---|---|---|---|---|---|---|"]
+             "stoch. | train | len | gate |", "|---|---|---|---|---|---|---|---|---|"]
     for r in sorted(runs, key=lambda r: (r["task"], _method_order(r), r["label"])):
         final, training = r.get("final") or {}, r.get("training") or {}
         det = final.get("latent_returns") or []
@@ -284,6 +326,7 @@ def run_summary_table(runs: Iterable[dict]) -> str:
                      f"{det[z]:.2f}" if z < len(det) else "—",
                      f"{sto[z]:.2f}" if z < len(sto) else "—",
                      f"{t['mean_return']:.2f}" if t else "—",
+                     f"{t['mean_length']:.0f}" if t.get("mean_length") is not None else "—",
                      f"{gate:.0%}" if gate is not None and _gated(r) else "—"]
             lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
@@ -1303,6 +1346,9 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
             written["json"].append(p)
     if any(r.get("final") or r.get("training") for r in runs):
         md.append(run_summary_table(runs))
+        lengths = episode_length_table(runs)
+        if lengths:
+            md.append(lengths)
     for r in runs:
         p = paths_plot(r, os.path.join(out, f"paths_{r['task']}_{r['label']}.png"))
         if p:

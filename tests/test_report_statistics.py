@@ -300,3 +300,27 @@ def test_the_committed_cheetah_run_whose_gate_never_opened_is_found():
     assert runs[2]["training"]["gate"]["threshold"] == pytest.approx(-46.229, abs=1e-3)
     assert not report.gate_never_opened(runs[0]) and not report.gate_never_opened(runs[1])
     assert runs[1]["training"]["gate"]["over_last"] > runs[0]["training"]["gate"]["over_last"]
+
+
+def test_each_methods_training_episode_length_is_reported_beside_its_results(tmp_path):
+    """The mean training-episode length (last 20% of env steps, weighted over latents) per run
+    and per method: a 20-step sprint leaves a window opening at step 10 half an episode."""
+    rows = ["row,episode,env_steps,episode_length,task_return,latent,gate_open"]
+    lengths = [500, 500, 500, 500, 500, 500, 500, 500, 20, 40]  # the last 20%: 20 and 40
+    steps = 0
+    for i, n in enumerate(lengths):
+        steps += 100
+        rows.append(f"episode,{i + 1},{steps},{n},-10,{i % 2},0")
+    (tmp_path / "m.csv").write_text("\n".join(rows) + "\n")
+    training = report.training_summary(str(tmp_path / "m.csv"))
+    assert {z: t["mean_length"] for z, t in training["latents"].items()} == {0: 20.0, 1: 40.0}
+    fast = record("sac", 0, {"c": [1.0] * len(LEVELS)}, training=training)
+    slow = record("sac", 1, {"c": [1.0] * len(LEVELS)},
+                  training={"latents": {0: {"episodes": 3, "mean_return": -1.0,
+                                            "gate_open_fraction": None, "mean_length": 500.0}}})
+    assert report.mean_episode_length(fast) == 30.0
+    table = report.episode_length_table([fast, slow])
+    assert "| 265.0 | sac-s0 30, sac-s1 500 |" in table
+    assert "| len |" in report.run_summary_table([fast]) and "| 20 |" in report.run_summary_table(
+        [fast])
+    assert report.episode_length_table([record("sac", 0, {"c": [1.0] * len(LEVELS)})]) == ""
