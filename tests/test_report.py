@@ -231,8 +231,11 @@ def test_training_summary_counts_gate_openings_of_the_last_steps(tmp_path):
     path.write_text("\n".join(rows) + "\n")
     s = report.training_summary(str(path))
     assert s["since_env_steps"] == 800
-    assert s["latents"][0] == {"episodes": 1, "mean_return": -8.0, "gate_open_fraction": 1.0}
-    assert s["latents"][1] == {"episodes": 1, "mean_return": -9.0, "gate_open_fraction": 0.0}
+    # (no episode_length column: no mean length)
+    assert s["latents"][0] == {"episodes": 1, "mean_return": -8.0, "gate_open_fraction": 1.0,
+                               "mean_length": None}
+    assert s["latents"][1] == {"episodes": 1, "mean_return": -9.0, "gate_open_fraction": 0.0,
+                               "mean_length": None}
 
 
 def _records(tmp_path, specs, perturbation="obstacle", task="cheetah_goal"):
