@@ -22,8 +22,11 @@ Reads each run's config.json, final.json and metrics.csv(.gz) (episode rows) and
 The evaluation side (the barrier, per perturbation, with bootstrap CIs) is the report's:
 ``python -m launchers.report --runs=... --out=...``. With ``--against smerl`` this script also
 writes ``against_smerl.md``: per evaluated condition, each variant's probability of improvement
-over plain SMERL (rliable, stratified bootstrap 95% CI over the runs within each level, the
-report's normalised scores), P(variant > SMERL) = 1 - P(SMERL > variant).
+over plain SMERL with the run as the unit (a run's score: its level-mean; rliable on runs × 1
+matrices, percentile bootstrap 95% CI resampling whole runs, none for a group of one run),
+P(variant > SMERL) = 1 - P(SMERL > variant), beside the exact permutation p over seed labels
+(``report.permutation_test``) and the real coverage of small-sample intervals
+(``report.interval_notes``).
 """
 
 from __future__ import annotations
@@ -226,6 +229,13 @@ def figure(runs: list[dict], path: str) -> None:
     fig.savefig(path, dpi=120)
 
 
+def _interval(point: float, lo: float, hi: float) -> str:
+    """``point [lo, hi]``, or the point alone where there is no interval (a group of one run)."""
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return f"{point:.3f}"
+    return f"{point:.3f} [{lo:.3f}, {hi:.3f}]"
+
+
 def against(dirs: list[str], baseline: str, reps: int) -> str:
     """Markdown: P(variant > the baseline group) per condition (see the module docstring)."""
     from launchers import report as launcher_report
@@ -234,11 +244,7 @@ def against(dirs: list[str], baseline: str, reps: int) -> str:
     runs = [launcher_report.load_run(d) for d in dirs]
     task = runs[0]["task"]
     conditions = sorted({c for r in runs for c in r["evals"]})
-    lines = ["# Each variant against plain SMERL: probability of improvement", "",
-             "P(variant > SMERL) over runs × levels of the reported return (normalised per "
-             "level as in the report), rliable's stratified bootstrap 95% CI "
-             f"({reps} resamples); 0.5 = no difference.", "",
-             "| condition | variant | P(variant > SMERL) [95% CI] |", "|---|---|---|"]
+    rows, tests, ns, base_label = [], [], set(), None
     for condition in conditions:
         agg = report.aggregate(runs, task, condition)
         plain = [g for g in agg if agg[g]["method"] == baseline
@@ -247,10 +253,34 @@ def against(dirs: list[str], baseline: str, reps: int) -> str:
             raise SystemExit(f"no single plain {baseline} group among {list(agg)}")
         for g in agg:
             agg[g]["featured"] = g == plain[0]
+        base_label = report.shown_label(agg[plain[0]], n=True)
         stats = report.rliable_statistics(agg, reps=reps)
+        ns.update(len(a["seeds"]) for a in agg.values())
         for (_, other), (point, lo, hi) in stats["poi"].items():
-            lines.append(f"| {condition} | {agg[other]['label']} | {1 - point:.3f} "
-                         f"[{1 - hi:.3f}, {1 - lo:.3f}] |")
+            # the run's level-mean on the condition, variant runs against baseline runs
+            t = report.permutation_test(stats["scores"][other][:, 0],
+                                        stats["scores"][plain[0]][:, 0])
+            nx, ny = len(agg[other]["seeds"]), len(agg[plain[0]]["seeds"])
+            tests.append((nx, ny, t))
+            kind = (f"exact, {t['relabellings']} relabellings" if t["exact"]
+                    else f"{t['relabellings']} random relabellings")
+            rows.append(f"| {condition} | {report.shown_label(agg[other])} | {nx} vs {ny} | "
+                        f"{_interval(1 - point, 1 - hi, 1 - lo)} | "
+                        f"{t['diff']:.1f} | {t['p']:.3f} ({kind}) |")
+    notes = report.interval_notes(sorted(ns))
+    lines = ["# Each variant against plain SMERL: probability of improvement, the run as the unit",
+             "", f"Baseline: {base_label}. A run's score on a condition is its level-mean (the "
+             "mean over the condition's levels of its reported return, return units, no "
+             "normalisation). P(variant > SMERL): rliable's probability_of_improvement on runs × "
+             "1 matrices, the share of (variant run, SMERL run) pairs where the variant's "
+             "level-mean is the higher (ties ½), = 1 − P(SMERL > variant); 0.5 = no difference. "
+             f"95% CI: rliable's percentile bootstrap ({reps} resamples of whole runs, each "
+             "group's on its own); a group of one run gets none. permutation p: two-sided test "
+             "of mean variant − mean SMERL (level-means) over relabellings of the seed labels. "
+             + report.permutation_notes(tests) + (f" {notes}" if notes else ""), "",
+             "| condition | variant | runs | P(variant > SMERL) [95% CI] | "
+             "mean variant − mean SMERL | permutation p (two-sided) |",
+             "|---|---|---|---|---|---|"] + rows
     return "\n".join(lines) + "\n"
 
 

@@ -155,20 +155,44 @@ def evaluate_job(runs_root: str, run: str, condition: str) -> dict:
             "seconds": seconds}
 
 
+def run_values(jobs: list[dict], values: list[float]) -> list[dict]:
+    """The run as the unit: ``values`` holds one number per level of ``jobs`` (in their order);
+    per run (``job["run"]``, in order of first appearance), its level-mean on each condition
+    and its value: its mean over its levels of every condition (its conditions' level-means
+    weighted by their level counts, the same for every run on one grid, so the mean over runs
+    is the mean over levels)."""
+    out, k = {}, 0
+    for j in jobs:
+        n = len(j["levels"])
+        entry = out.setdefault(j["run"], {"run": j["run"], "level_means": {}, "_sum": 0.0,
+                                          "_n": 0})
+        chunk = values[k:k + n]
+        k += n
+        entry["level_means"][j["condition"]] = float(np.mean(chunk))
+        entry["_sum"] += float(np.sum(chunk))
+        entry["_n"] += n
+    if k != len(values):
+        raise ValueError(f"{len(values)} values for {k} levels")
+    return [{"run": e["run"], "value": e["_sum"] / e["_n"], "level_means": e["level_means"]}
+            for e in out.values()]
+
+
 def summarise(jobs: list[dict]) -> dict:
     """Per mode, method, strategy and budget: reported return, regret, share of levels with no
     regret, and against exhaustive at the same budget: mean reported difference, levels won and
-    lost (oracle value better / worse by more than TOL), and the mean regret difference with a
-    paired bootstrap CI over levels (``report.bootstrap_ci``, levels resampled within each job:
-    one run's one condition; for exhaustive itself, the difference to the protocol's B = 25)."""
+    lost (oracle value better / worse by more than TOL), and the mean regret difference to a
+    baseline (exhaustive at the same budget; for exhaustive itself the protocol's B = 25) with
+    a paired percentile bootstrap 95% CI resampling whole runs: each run's difference is its
+    mean over its levels (``run_values``: the same run's regret under both strategies), and
+    ``report.bootstrap_ci`` resamples those run values (with three runs the CI is their [min,
+    max])."""
     from smerl_dmc import report
 
     out = {}
     for mode in MODES:
         for method in METHOD_NAMES:
-            items = [lv[mode] for j in jobs if j["method"] == method for lv in j["levels"]]
-            strata = [i for i, j in enumerate(jobs) if j["method"] == method
-                      for _ in j["levels"]]
+            method_jobs = [j for j in jobs if j["method"] == method]
+            items = [lv[mode] for j in method_jobs for lv in j["levels"]]
             if not items:
                 continue
             for strategy in STRATEGIES:
@@ -190,6 +214,10 @@ def summarise(jobs: list[dict]) -> dict:
                         won += v[z] > v[zx] + TOL
                         lost += v[z] < v[zx] - TOL
                         spent.append(it["choices"][key]["spent"])
+                    per_run = run_values(method_jobs, reg_diff)
+                    by_run = [r["value"] for r in per_run]
+                    ci = (report.bootstrap_ci(by_run, n_boot=BOOT_REPS, seed=BOOT_SEED)
+                          if len(by_run) >= 2 else None)
                     out[f"{mode}/{method}/{key}"] = {
                         "mode": mode, "method": method, "strategy": strategy,
                         "budget": budget, "levels": len(items),
@@ -200,9 +228,10 @@ def summarise(jobs: list[dict]) -> dict:
                         "won_vs_exhaustive": int(won), "lost_vs_exhaustive": int(lost),
                         "mean_spent": float(np.mean(spent)),
                         "regret_minus_baseline": {
-                            "baseline": base, "mean": float(np.mean(reg_diff)),
-                            "ci95": list(report.bootstrap_ci(
-                                reg_diff, n_boot=BOOT_REPS, seed=BOOT_SEED, strata=strata))},
+                            "baseline": base, "unit": "run", "runs": len(by_run),
+                            "mean": float(np.mean(by_run)),
+                            "ci95": None if ci is None else list(ci),
+                            "per_run": per_run},
                     }
     return out
 
@@ -233,12 +262,14 @@ def table(summary: dict) -> str:
                     lines.append(f"| {name} | {strategy} | " + " | ".join(cells)
                                  + " | " + " / ".join(reps) + " |")
         lines.append("")
-    lines += ["### Regret differences with 95% CIs", "",
-              "Mean over levels of `regret(strategy) − regret(baseline)` (negative: the strategy "
-              "chose better latents), with a paired bootstrap 95% CI (levels resampled within "
-              f"each run and condition, {BOOT_REPS} resamples). Baseline: exhaustive at the same "
-              f"budget for halving and UCB; the protocol (exhaustive at B = {max(BUDGETS)}) for "
-              "exhaustive.", "",
+    lines += ["### Regret differences with 95% CIs, the run as the unit", "",
+              "Mean over runs of `regret(strategy) − regret(baseline)` (negative: the strategy "
+              "chose better latents); a run's difference is its mean over its levels (its "
+              "conditions' level-means weighted by their level counts, so the mean over runs is "
+              "the mean over levels), the same run's regret under both; paired percentile "
+              f"bootstrap 95% CI resampling whole runs ({BOOT_REPS} resamples). Baseline: "
+              "exhaustive at the same budget for halving and UCB; the protocol (exhaustive at "
+              f"B = {max(BUDGETS)}) for exhaustive. " + run_notes(summary), "",
               "| mode | method | strategy | " + " | ".join(f"B={b}" for b in BUDGETS) + " |",
               "|---|---|---|" + "---|" * len(BUDGETS)]
     for mode in MODES:
@@ -251,11 +282,30 @@ def table(summary: dict) -> str:
                     if not d or d["baseline"] == f"{strategy}-{b}":
                         cells.append("—")
                         continue
-                    cells.append(f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]")
+                    cells.append(f"{d['mean']:+.3f}" if d.get("ci95") is None else
+                                 f"{d['mean']:+.3f} [{d['ci95'][0]:+.3f}, {d['ci95'][1]:+.3f}]")
                 if any(c != "—" for c in cells):
                     lines.append(f"| {mode} | {name} | {strategy} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
+
+
+def run_notes(summary: dict) -> str:
+    """What the CIs of the regret differences can say with the runs they had: a one-run cell
+    shows its value alone; a small n's CI is the runs' [min, max] with its real coverage
+    (``report.interval_notes``); and the smallest two-sided p of an exact paired test over
+    seeds (sign flips of n run differences, 2 / 2^n)."""
+    from smerl_dmc import report
+
+    ns = sorted({d["runs"] for s in summary.values()
+                 if (d := s.get("regret_minus_baseline")) and "runs" in d})
+    notes = [report.interval_notes(ns)] if ns else []
+    for n in ns:
+        if n >= 2:
+            notes.append(f"A CI of {n} runs that excludes 0 means all {n} runs' differences have "
+                         f"one sign; an exact sign-flip test over {n} paired runs cannot give a "
+                         f"two-sided p below 2 / 2^{n} = {2 / 2 ** n:.2f}.")
+    return " ".join(x for x in notes if x)
 
 
 def losses(jobs: list[dict]) -> str:

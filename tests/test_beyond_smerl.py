@@ -235,3 +235,49 @@ def test_the_training_analysis_reads_each_latents_temperature(tmp_path, monkeypa
     beyond_smerl.main()
     both = json.loads((out / "training.json").read_text())
     assert sorted(both) == ["smerl", "smerl+latent_temperature"]
+
+
+def _variant_record(seed, returns, **agent):
+    """A run record of one condition ``a`` (``returns``: reported return per level)."""
+    levels = [0.0, 0.5, 1.0]
+    agent = {"gate": True, "r_sac": -10.0, "eps_fraction": 0.1, "latent_temperature": False,
+             "online_r_star": False, **agent}
+    name = "smerl" + "".join(f"-{k}" for k, v in agent.items() if v is True and k != "gate")
+    return {
+        "workdir": f"/runs/{name}-s{seed}", "label": f"{name}-s{seed}", "task": "t",
+        "method": "smerl", "method_label": "SMERL", "featured": True, "seed": seed,
+        "config": {"task": "t", "method": "smerl", "seed": seed, "agent": agent},
+        "evals": {"a": {"levels": levels, "reported_return": [float(x) for x in returns]}},
+        "alpha": None, "eps_fraction": 0.1, "r_sac": -10.0, "paths": None, "recordings": [],
+        "final": None, "training": None,
+    }
+
+
+def test_against_smerl_takes_the_run_as_the_unit_with_permutation_p_and_no_one_run_interval(
+        monkeypatch):
+    """benchmarks/beyond_smerl.py --against: P(variant > SMERL) compares runs' level-means (not
+    runs × levels), beside the exact permutation p; a group of one run prints its value alone,
+    and the small-sample coverage is stated."""
+    from benchmarks import beyond_smerl
+    from launchers import report as launcher_report
+
+    records = [_variant_record(s, [s + 1] * 3) for s in range(3)]           # 1, 2, 3
+    # one run that wins two of three levels but whose level-mean (−3.3) is the lowest
+    records.append(_variant_record(0, [10, -30, 10], latent_temperature=True))
+    records += [_variant_record(s, [s + 4] * 3, online_r_star=True) for s in range(3)]
+    by_dir = {r["workdir"]: r for r in records}
+    monkeypatch.setattr(launcher_report, "load_run", lambda d: by_dir[d])
+    text = beyond_smerl.against(list(by_dir), "smerl", reps=200)
+    rows = {line.split(" | ")[1]: line for line in text.splitlines() if line.startswith("| a |")}
+    one = rows["SMERL (latent_temperature=True, online_r_star=False)"]
+    # every (variant run, SMERL run) pair of level-means is lost: P = 0, and no interval
+    assert one == ("| a | SMERL (latent_temperature=True, online_r_star=False) | 1 vs 3 | "
+                   "0.000 | -5.3 | 0.250 (exact, 4 relabellings) |")
+    three = rows["SMERL (latent_temperature=False, online_r_star=True)"]
+    assert three == ("| a | SMERL (latent_temperature=False, online_r_star=True) | 3 vs 3 | "
+                     "1.000 [1.000, 1.000] | 3.0 | 0.100 (exact, 20 relabellings) |")
+    assert "nan" not in text
+    assert "the run as the unit" in text and "resamples of whole runs" in text
+    assert "1 − 2·0.5^3 = 75%, not 95%" in text and "intervals need ≥ 2 runs" in text
+    assert "smallest possible two-sided p is 0.10" in text
+    assert "stratified" not in text and "runs × levels" not in text

@@ -246,3 +246,64 @@ def test_the_benchmark_figure_has_one_column_per_method_it_was_given(tmp_path, m
     assert titles == sorted(f"{sb.METHOD_NAMES[m]}, {mode} episodes"
                             for m in methods for mode in sb.MODES)
     plt.close(fig)
+
+
+def _selection_job(run, condition, regrets):
+    """A selection_budget job of method smerl: two latents worth 0 and −1 at every level;
+    every strategy and budget picks latent 0 except halving at B = 10, which picks latent 1
+    where ``regrets`` says 1 (its regret difference to exhaustive at B = 10 per level)."""
+    from benchmarks import selection_budget as sb
+
+    def choices(r):
+        return {f"{s}-{b}": {"selected": int(r and s == "halving" and b == 10),
+                             "episodes": [b // 2, b - b // 2], "spent": b}
+                for s in sb.STRATEGIES for b in sb.BUDGETS}
+
+    levels = [{"level": float(i), **{mode: {"oracle_means": [0.0, -1.0],
+                                            "reported_means": [0.0, -1.0],
+                                            "choices": choices(r)} for mode in sb.MODES}}
+              for i, r in enumerate(regrets)]
+    return {"run": run, "method": "smerl", "seed": int(run[-1]), "condition": condition,
+            "levels": levels}
+
+
+def test_selection_regret_cis_resample_whole_runs_not_levels():
+    """benchmarks/selection_budget.py: a run's regret difference is its mean over its levels,
+    and the paired bootstrap resamples runs: three runs with the same mean have a zero-width
+    CI, though their levels differ (resampling (run, level) pairs would spread it)."""
+    from benchmarks import selection_budget as sb
+    from smerl_dmc import report
+
+    per_run = {0: [1, 0, 1, 0], 1: [0, 1, 0, 1], 2: [1, 1, 0, 0]}
+    jobs = [_selection_job(f"smerl-s{s}", "c", r) for s, r in per_run.items()]
+    d = sb.summarise(jobs)["stochastic/smerl/halving-10"]["regret_minus_baseline"]
+    assert d["mean"] == 0.5 and d["ci95"] == [0.5, 0.5]
+    assert d["baseline"] == "exhaustive-10" and d["unit"] == "run" and d["runs"] == 3
+    assert [r["value"] for r in d["per_run"]] == [0.5, 0.5, 0.5]
+    levels = [x for r in per_run.values() for x in r]
+    lo, hi = report.bootstrap_ci(levels, n_boot=sb.BOOT_REPS, seed=sb.BOOT_SEED,
+                                 strata=[s for s in per_run for _ in range(4)])
+    assert lo < 0.5 < hi  # what resampling levels within each run gave
+    # runs differ: the CI of three runs is their [min, max]; a run's value weighs its
+    # conditions by their level counts (its mean over all its levels)
+    jobs = [_selection_job("smerl-s0", "c", [0, 0]), _selection_job("smerl-s0", "d", [1, 1]),
+            _selection_job("smerl-s1", "c", [1, 1]), _selection_job("smerl-s1", "d", [1, 1]),
+            _selection_job("smerl-s2", "c", [1, 0]), _selection_job("smerl-s2", "d", [0, 0])]
+    jobs[1]["levels"] *= 3  # condition d of run 0: six levels
+    summary = sb.summarise(jobs)
+    d = summary["deterministic/smerl/halving-10"]["regret_minus_baseline"]
+    assert [r["value"] for r in d["per_run"]] == [0.75, 1.0, 0.25]
+    assert d["per_run"][0]["level_means"] == {"c": 0.0, "d": 1.0}
+    assert d["ci95"] == [0.25, 1.0] and d["mean"] == pytest.approx(2 / 3)
+    text = sb.table(summary)
+    assert "the run as the unit" in text and "1 − 2·0.5^3 = 75%, not 95%" in text
+    assert ("| deterministic | SMERL | halving | +0.000 [+0.000, +0.000] | "
+            "+0.667 [+0.250, +1.000] |") in text
+    # one run: its value alone, no interval
+    one = sb.summarise(jobs[:2])
+    d = one["deterministic/smerl/halving-10"]["regret_minus_baseline"]
+    assert d["runs"] == 1 and d["ci95"] is None
+    text = sb.table(one)
+    assert "| deterministic | SMERL | halving | +0.000 | +0.750 | +0.000 | +0.000 |" in text
+    assert "intervals need ≥ 2 runs" in text
+    json.dumps(one)
