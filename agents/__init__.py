@@ -25,10 +25,13 @@ from agents.factory import (
     RARL,
     family,
     make_agent,
+    memory_estimate,
+    method_mismatches,
     parse_agent_config,
 )
 from agents.rarl import RarlAgent, RarlConfig, rarl_config
 
 __all__ = ["ALL_METHODS", "DIVERSITY", "FAMILIES", "METHODS", "PAPER_NAV2D", "RARL", "STAT_KEYS",
            "DiversityAgent", "DiversityConfig", "LatentPolicy", "RarlAgent", "RarlConfig",
-           "family", "make_agent", "method_config", "parse_agent_config", "rarl_config"]
+           "family", "make_agent", "memory_estimate", "method_config", "method_mismatches",
+           "parse_agent_config", "rarl_config"]

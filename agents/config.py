@@ -181,6 +181,7 @@ class DiversityConfig:
         return cls(**dict(values))
 
 
+_DEFAULTS = {f.name: f.default for f in dataclasses.fields(DiversityConfig)}
 _INTS = ("num_latents", "batch_size", "updates_per_step", "learning_starts", "max_episode_steps",
          "buffer_episodes", "num_threads", "dual_window", "r_star_window")
 _OPTIONAL_INTS = ("buffer_size",)
@@ -236,6 +237,41 @@ def needs_r_sac(values: Mapping[str, Any]) -> bool:
     """Whether an agent section (a run config's ``agent``) lacks the R_SAC its gate needs."""
     return (bool(values.get("gate")) and values.get("r_sac") is None
             and values.get("threshold") is None and not values.get("online_r_star"))
+
+
+def method_mismatches(method: str, values: Mapping[str, Any]) -> list[str]:
+    """How an agent section (``values``, a run config's ``agent``) contradicts what makes
+    ``method`` that method, one phrase per field; [] when it agrees.
+
+    What defines a method is what tells the rows of the table above apart: one policy (K = 1)
+    or several latents, the gate on or off, the task reward and the intrinsic reward used or
+    not (their weights zero or not), and the Lagrangian where the preset has one. The preset's
+    other numbers (K = 5, alpha = 10) are paper values a run may override
+    (``--config.agent.alpha=1`` is still SMERL); ``lagrange`` on a gated preset is an option
+    of it (docs/beyond_smerl.md). A missing field takes the preset's value."""
+    if method not in _PRESETS:
+        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(METHODS)}")
+    preset = _PRESETS[method]
+
+    def value(name):
+        return values.get(name, preset.get(name, _DEFAULTS[name]))
+
+    out = []
+    if values.get("method", method) != method:
+        out.append(f"agent.method={values['method']!r}")
+    k = value("num_latents")
+    if (preset["num_latents"] == 1) != (k == 1):
+        want = "1 (one policy)" if preset["num_latents"] == 1 else "> 1 (several latents)"
+        out.append(f"agent.num_latents={k!r} (the preset's {preset['num_latents']}: {want})")
+    if bool(value("gate")) != preset["gate"]:
+        out.append(f"agent.gate={value('gate')!r} (the preset's {preset['gate']})")
+    for name in ("task_weight", "alpha"):
+        if (preset[name] == 0) != (value(name) == 0):
+            want = "0" if preset[name] == 0 else "> 0"
+            out.append(f"agent.{name}={value(name)!r} (the preset's {preset[name]}: {want})")
+    if preset.get("lagrange") and not value("lagrange"):
+        out.append(f"agent.lagrange={value('lagrange')!r} (the preset's True)")
+    return out
 
 
 def method_config(method: str, **overrides: Any) -> DiversityConfig:

@@ -209,6 +209,42 @@ class LatentPolicy:
         return self._agent.act(flat, self._latents, deterministic=self.deterministic)[0]
 
 
+def mlp_parameters(in_dim: int, hidden_sizes, out_dim: int) -> int:
+    """Weights and biases of a ``smerl_dmc.networks.mlp(in_dim, hidden_sizes, out_dim)``."""
+    dims = [int(in_dim), *map(int, hidden_sizes), int(out_dim)]
+    return sum(i * o + o for i, o in zip(dims[:-1], dims[1:], strict=False))
+
+
+def memory_estimate(observation_spec, action_spec, config: DiversityConfig) -> dict[str, int]:
+    """Bytes a ``DiversityAgent(observation_spec, action_spec, config)`` allocates, by part, from
+    the shapes alone (nothing is built): ``replay`` (its preallocated buffer,
+    ``config.buffer_capacity()`` transitions), ``checkpoint`` (the copy of the buffer's filled
+    part each training checkpoint takes, at most the whole buffer), ``networks`` (policy, twin
+    critics and discriminator with their gradients and two Adam moments, the target critics)
+    and ``activations`` (a rough bound on one update's forward and backward passes)."""
+    _, _, obs_size, policy_dim, disc_cols, _ = observations.layout(
+        observation_spec, config.observation_keys, config.discriminator_keys)
+    a = int(np.prod(action_spec.shape, dtype=np.int64))
+    k = int(config.num_latents)
+    hidden = tuple(config.hidden_sizes)
+    disc_hidden = tuple(config.discriminator_hidden_sizes or hidden)
+    trained = (mlp_parameters(policy_dim + k, hidden, 2 * a)
+               + 2 * mlp_parameters(policy_dim + k + a, hidden, 1)
+               + mlp_parameters(len(disc_cols), disc_hidden, k) + k)
+    target = 2 * mlp_parameters(policy_dim + k + a, hidden, 1)
+    replay = ReplayBuffer.nbytes_for(config.buffer_capacity(), obs_size, a)
+    rows = int(config.buffer_capacity())
+    return {
+        "replay": replay,
+        "checkpoint": rows * (4 * (2 * obs_size + a + 2) + 8 + 8) + rows * (8 + 1 + 8),
+        # float32 parameter, gradient and Adam's two moments; the target critics: parameters
+        "networks": 4 * (4 * trained + target),
+        # each update: the policy, four critic passes of two members and the discriminator,
+        # forward and backward, over one minibatch
+        "activations": 4 * int(config.batch_size) * 16 * (sum(hidden) + sum(disc_hidden)),
+    }
+
+
 class DiversityAgent:
     """Latent-conditioned SAC with a discriminator q(z|s) and a per-trajectory reward gate."""
 

@@ -19,8 +19,11 @@ from collections.abc import Callable, Mapping
 from typing import Any
 
 from agents.config import METHODS, DiversityConfig
+from agents.config import method_mismatches as diversity_method_mismatches
 from agents.diversity import DiversityAgent
+from agents.diversity import memory_estimate as diversity_memory_estimate
 from agents.rarl import RarlAgent, RarlConfig
+from agents.rarl import memory_estimate as rarl_memory_estimate
 
 DIVERSITY = "diversity"
 RARL = "rarl"
@@ -49,6 +52,27 @@ def parse_agent_config(method: str, values: Mapping[str, Any]) -> DiversityConfi
 
 def _values(section) -> dict[str, Any]:
     return section.to_dict() if hasattr(section, "to_dict") else dict(section)
+
+
+def method_mismatches(method: str, values: Mapping[str, Any]) -> list[str]:
+    """How an agent section contradicts what defines ``method`` (``agents.config``'s
+    ``method_mismatches`` for a diversity method; a RARL section is RarlConfig's to check:
+    another family's fields are unknown to it); ValueError for an unknown method."""
+    if family(method) == RARL:
+        return ([f"agent.method={values['method']!r}"]
+                if values.get("method", method) != method else [])
+    return diversity_method_mismatches(method, values)
+
+
+def memory_estimate(run_config, env) -> dict[str, int]:
+    """Bytes, by part, the agent of ``run_config`` on ``env`` would allocate (see
+    ``agents.diversity.memory_estimate`` and ``agents.rarl.memory_estimate``), computed from the
+    shapes without building anything; ValueError or TypeError for a config that cannot be
+    built."""
+    config = parse_agent_config(run_config["method"], _values(run_config["agent"]))
+    if isinstance(config, RarlConfig):
+        return rarl_memory_estimate(env.observation_spec(), env.action_spec(), config)
+    return diversity_memory_estimate(env.observation_spec(), env.action_spec(), config)
 
 
 def make_agent(run_config, env, *,

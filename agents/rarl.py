@@ -180,6 +180,28 @@ def rarl_config(task: str | None, *, adversary_bound: float, max_episode_steps: 
                          "max_episode_steps": max_episode_steps, **overrides})
 
 
+def memory_estimate(observation_spec, action_spec, config: RarlConfig) -> dict[str, int]:
+    """A rough bound on the bytes a ``RarlAgent`` allocates, by part, from the shapes alone:
+    ``batch`` (the on-policy batch and the rollout copies TRPO makes of it), ``networks`` (both
+    players' policy and value networks with their gradients and optimiser state) and
+    ``activations`` (TRPO's full-batch passes). The adversary's action size is taken as the
+    protagonist's (its hook is not known before the environment gets it)."""
+    from agents.diversity import mlp_parameters
+    from smerl_dmc import observations
+
+    _, _, obs, _, _, _ = observations.layout(observation_spec, config.observation_keys)
+    a = int(np.prod(action_spec.shape, dtype=np.int64))
+    hidden = tuple(config.hidden_sizes)
+    value_hidden = tuple(config.value_hidden_sizes or hidden)
+    params = 2 * (mlp_parameters(obs, hidden, a) + a + mlp_parameters(obs, value_hidden, 1))
+    rows = int(config.batch_size)
+    return {
+        "batch": 3 * rows * (4 * (2 * obs + 2 * a) + 8 + 8 + 1),
+        "networks": 4 * 6 * params,
+        "activations": 4 * rows * 4 * (sum(hidden) + sum(value_hidden)),
+    }
+
+
 class _Batch:
     """The on-policy batch being collected: ``batch_size`` preallocated rows, ``n`` filled."""
 

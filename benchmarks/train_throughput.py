@@ -22,6 +22,11 @@ Sections (``--sections``):
 - ``profile`` (not in the default set): torch.profiler over 100 training steps of each trainer;
   prints ms per step, the part spent in GEMMs, and the number of GEMM and aten calls per step.
 
+The first line, and the train section's, name the CPU: its model and ISA flags
+(``smerl_dmc.cpu.describe()``) and whether it computes bf16 natively (without AVX-512 BF16 or
+AMX, torch emulates bf16 and ``ours-bf16`` is many times slower than ``ours-fp32``); ``--json``
+records them under ``cpu``.
+
 ``--device`` (default ``auto``: CUDA when present) applies to ours and SB3 alike; on a GPU
 machine ``--task walker_velocity --sections train`` gives the 1M-step walker time (the train
 table's last column: 10^6 / wall steps/s, in hours; CPU-s figures do not count GPU time). Figures in
@@ -34,7 +39,6 @@ import argparse
 import functools
 import json
 import os
-import platform
 import resource
 import statistics
 import subprocess
@@ -50,6 +54,7 @@ import torch  # noqa: E402
 import agents  # noqa: E402
 import tasks  # noqa: E402
 from launchers import configs  # noqa: E402
+from smerl_dmc import cpu as cpu_info  # noqa: E402
 from smerl_dmc import evaluation  # noqa: E402
 from smerl_dmc.loop import EnvironmentLoop  # noqa: E402
 
@@ -186,6 +191,8 @@ def section_train(args) -> dict:
     print(f"\n[train] {args.task}, {net} ({len(NET['hidden_sizes'])} layers), batch "
           f"{NET['batch_size']}, 1 update/step, 1 thread; "
           f"{args.rounds} interleaved rounds of {args.burst} steps (median)")
+    print(f"CPU: {cpu_info.describe()}; native bf16: "
+          f"{'yes' if cpu_info.has_native_bf16() else 'no (bf16 is emulated: much slower)'}")
     print("(a population's figures are agent-steps: its members' env steps together)")
     print(f"{'config':<17} {'steps/s wall':>13} {'steps/s CPU':>12} {'x SB3 wall':>11} "
           f"{'x SB3 CPU':>10} {'1M steps, h':>12}")
@@ -358,11 +365,11 @@ def main() -> None:
         worker_main(args)
         return
     load = os.getloadavg()
-    print(f"{platform.processor() or platform.machine()}, {os.cpu_count()} CPUs, torch "
+    print(f"{cpu_info.describe()}, {os.cpu_count()} CPUs, torch "
           f"{torch.__version__}, device "
           f"{agents.DiversityConfig(device=args.device).resolved_device()}, "
           f"load average before {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}")
-    figures = {}
+    figures = {"cpu": {**cpu_info.signature(), "native_bf16": cpu_info.has_native_bf16()}}
     for section in args.sections.split(","):
         figures[section] = {"train": section_train, "parallel": section_parallel,
                             "eval": section_eval, "profile": section_profile}[section](args)

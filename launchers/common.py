@@ -243,6 +243,19 @@ def read_run_config(workdir: str) -> dict:
     return cfg
 
 
+def allocation_failure(err: BaseException) -> str | None:
+    """The allocator's one-line message when ``err`` is a failed allocation (MemoryError,
+    torch's "can't allocate memory" / CUDA out of memory), else None."""
+    if isinstance(err, MemoryError):
+        return str(err).strip().splitlines()[0] if str(err).strip() else "MemoryError"
+    text = str(err)
+    if isinstance(err, RuntimeError) and ("allocate" in text or "out of memory" in text):
+        lines = [line.strip() for line in text.splitlines() if line.strip()]
+        return next((line for line in lines if "allocate" in line or "memory" in line),
+                    lines[0] if lines else "out of memory")
+    return None
+
+
 def check_choice(kind: str, value: str, valid) -> str:
     if value not in valid:
         raise UserError(f"unknown {kind} {value!r}; valid: {', '.join(valid)}")
@@ -279,6 +292,14 @@ def main_with_errors(main: Callable[..., None], *, config_overrides: bool = Fals
             sys.exit(2)
         except RunFailed as e:
             print(f"error: {e}", file=sys.stderr)
+            sys.exit(1)
+        except (MemoryError, RuntimeError) as e:  # the machine ran out of memory
+            failure = allocation_failure(e)
+            if failure is None:
+                raise
+            print(f"error: out of memory: {failure} (the files written before are kept; "
+                  "--resume continues from the last checkpoint once there is room)",
+                  file=sys.stderr)
             sys.exit(1)
         except OSError as e:  # a full or read-only disk, a missing permission
             if not e.strerror:

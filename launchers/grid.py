@@ -216,7 +216,9 @@ def expand(blocks, seeds, *, root: str, fixed: dict | None = None, r_sac: dict |
                 raise common.UserError(f"config.{k} is both fixed (--config) and swept (--grid)")
         for task in dict.fromkeys(task_list):
             common.check_choice("task", task, tasks_pkg.TASKS)
-            perts = evaluations(task, evaluate, fixed.get("eval.force_mode", "pulse"))
+            # (what a run's config.eval.force_mode will be: the fixed value, else the preset's)
+            perts = evaluations(task, evaluate, fixed.get(
+                "eval.force_mode", configs.get_config(task, "sac").eval.force_mode))
             for method in dict.fromkeys(method_list):
                 common.check_choice("method", method, configs.ALL_METHODS)
                 for combo in itertools.product(*[points for _, points in axes]):
@@ -272,7 +274,7 @@ def read_r_sac(paths, tasks_in_sweep) -> dict:
                 raise common.UserError(f"{r_json} is not an r_sac.json ({e})") from None
             for probe in (os.path.join(path, run_name("sac", 0)), path):
                 if os.path.exists(runs.config_path(probe)):
-                    task = common.read_run_config(probe)["task"]
+                    task = runs.read_run_config(probe)["task"]
                     break
             else:
                 repro = os.path.join(path, "reproduce.json")
@@ -284,7 +286,7 @@ def read_r_sac(paths, tasks_in_sweep) -> dict:
                     raise common.UserError(f"cannot tell which task {r_json} is for")
                 task = tasks_in_sweep[0]
         elif os.path.exists(runs.config_path(path)):
-            cfg = common.read_run_config(path)
+            cfg = runs.read_run_config(path)
             if cfg.get("method") != "sac":
                 raise common.UserError(f"{path} is a {cfg.get('method')} run, not a SAC run")
             final = runs.read_final(path)
@@ -309,7 +311,7 @@ def check_existing(run_list: list[Run], previous: dict | None = None) -> None:
     for run in run_list:
         if not os.path.exists(runs.config_path(run.workdir)):
             continue
-        saved = common.read_run_config(run.workdir)
+        saved = runs.read_run_config(run.workdir)
         for name in ("task", "method", "seed"):
             if saved.get(name) != getattr(run, name):
                 raise common.UserError(f"{run.workdir} holds a run with {name}="

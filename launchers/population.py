@@ -105,12 +105,14 @@ def train_population(configs_: list, workdirs: list[str], *, resume: bool = True
         raise common.UserError("a population cannot train the same run directory twice")
     results: dict[str, dict | Exception] = {}
     todo = []
+    claimed = 0  # memory of the members built so far: one process holds them all
     for config, workdir in zip(configs_, workdirs, strict=True):
-        built = train.prepare(config, workdir)
+        built = train.prepare(config, workdir, claimed=claimed)
         if built is None:
             results[workdir] = train._already_trained(workdir)
         else:
             todo.append((config, workdir, *built))
+            claimed += sum(runs.memory_estimate(config, built[0]).values())
     if not todo:
         return results
     keys = [population_key(c) for c, *_ in todo]

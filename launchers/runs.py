@@ -3,7 +3,13 @@
 A run directory holds ``config.json`` (the full config, ``format: smerl_dmc.run/1``),
 ``metrics.csv``, ``checkpoints/latest.pt`` (the whole training state, resumable),
 ``checkpoints/policy.pt`` (the trained networks, for evaluation), ``final.json`` (written last:
-the run is finished), ``eval/<perturbation>.json`` and ``recordings/``.
+the run is finished), ``eval/<perturbation>.json``, ``recordings/``, and ``run.json`` (the run's
+random identity, which each of its checkpoints records: a resume from another run's checkpoint
+is refused, docs/errors.md).
+
+Every load of a run checks its config.json (``read_run_config``: task, method and the agent
+section's defining fields against the method's preset) and, for the policy, that config.json
+is the task and method the policy was trained on (``load_policy``).
 """
 
 from __future__ import annotations
@@ -13,6 +19,8 @@ import json
 import os
 import socket
 import sys
+import uuid
+from collections.abc import Mapping
 
 import ml_collections
 import numpy as np
@@ -20,7 +28,7 @@ import numpy as np
 import agents
 import tasks
 from launchers import common, configs
-from smerl_dmc import checkpoint
+from smerl_dmc import checkpoint, cpu, memory
 
 RUN_FORMAT = "smerl_dmc.run/1"
 
@@ -43,6 +51,37 @@ def final_path(workdir: str) -> str:
 
 def diverged_path(workdir: str) -> str:
     return os.path.join(workdir, "diverged.json")
+
+
+def run_id_path(workdir: str) -> str:
+    return os.path.join(workdir, "run.json")
+
+
+RUN_ID_FORMAT = "smerl_dmc.run-id/1"
+
+
+def read_run_id(workdir: str) -> str | None:
+    """The run's identity (``run.json``: a random id written when the run starts from step 0,
+    stored in each of its checkpoints); None for a run directory written before run ids
+    existed."""
+    path = run_id_path(workdir)
+    if not os.path.exists(path):
+        return None
+    data = common.read_json(path, "the run's identity",
+                            f"delete it (the next checkpoint of {workdir} is then trusted as "
+                            "the run's own)")
+    if not isinstance(data, dict) or not isinstance(data.get("run_id"), str):
+        raise common.UserError(f"{path} is not a smerl_dmc run.json (a JSON object with a "
+                               f"run_id); delete it (the next checkpoint of {workdir} is then "
+                               "trusted as the run's own)")
+    return data["run_id"]
+
+
+def write_run_id(workdir: str, run_id: str | None = None) -> str:
+    """Writes ``run.json`` with ``run_id`` (default: a new random id); returns the id."""
+    run_id = run_id or uuid.uuid4().hex
+    common.atomic_write_json(run_id_path(workdir), {"format": RUN_ID_FORMAT, "run_id": run_id})
+    return run_id
 
 
 def is_finished(workdir: str) -> bool:
@@ -106,6 +145,118 @@ def check_config(config) -> None:
         agents.parse_agent_config(config.method, config.agent.to_dict())
     except (ValueError, TypeError) as e:
         raise common.UserError(f"config.agent: {e}") from None
+
+
+def replay_capacity(config) -> int | None:
+    """The transitions the run's replay buffer holds: its agent's ``buffer_size`` (or
+    ``buffer_episodes`` × ``max_episode_steps``), at most ``total_steps``, the transitions the
+    run can ever store (a larger buffer would never fill: clipping it changes no number,
+    smerl_dmc/replay.py); None for an agent without a replay buffer (RARL)."""
+    if agents.family(config.method) != agents.DIVERSITY:
+        return None
+    section = agents.parse_agent_config(config.method, config.agent.to_dict())
+    return max(1, min(section.buffer_capacity(), int(config.total_steps)))
+
+
+def _agent_run_config(config, buffer_size: int | None) -> dict:
+    """What ``agents.make_agent`` reads of a run config (method, seed, agent section), with the
+    agent's replay buffer sized ``buffer_size`` transitions (None: as the config says)."""
+    section = config.agent.to_dict()
+    if buffer_size is not None:
+        section["buffer_size"] = int(buffer_size)
+    return {"method": config.method, "seed": config.seed, "agent": section}
+
+
+_PART_NAMES = {"replay": "replay buffer", "checkpoint": "its copy in each checkpoint",
+               "networks": "networks and optimiser", "activations": "update activations",
+               "batch": "on-policy batch"}
+
+
+def memory_estimate(config, env) -> dict[str, int]:
+    """Bytes, by part, the run's agent needs on ``env`` (``agents.memory_estimate``), with its
+    replay buffer as ``make_agent`` sizes it (``replay_capacity``); nothing is built."""
+    return agents.memory_estimate(_agent_run_config(config, replay_capacity(config)), env)
+
+
+def _device(config):
+    import torch
+
+    if agents.family(config.method) != agents.DIVERSITY:
+        return torch.device("cpu")
+    return agents.parse_agent_config(config.method, config.agent.to_dict()).resolved_device()
+
+
+def _describe_parts(parts: dict[str, int], capacity: int | None) -> str:
+    out = []
+    for name, n in parts.items():
+        label = _PART_NAMES.get(name, name)
+        if name == "replay" and capacity is not None:
+            label += f" of {capacity:,} transitions"
+        out.append(f"{label} {memory.format_bytes(n)}")
+    return ", ".join(out)
+
+
+def check_memory(config, env, *, claimed: int = 0) -> int:
+    """Refuses (UserError, one line) a run whose estimated memory (``memory_estimate``), with
+    ``claimed`` bytes of other runs of this process, is more than ``memory.max_fraction()``
+    (50%) of this machine's physical memory; on a CUDA device the replay buffer and the
+    networks are compared with the GPU's memory instead. Returns the host bytes."""
+    parts = memory_estimate(config, env)
+    total = sum(parts.values())
+    try:
+        fraction = memory.max_fraction()
+    except ValueError as e:
+        raise common.UserError(str(e)) from None
+    device = _device(config)
+    capacity = replay_capacity(config)
+    host, host_parts = total, parts
+    if device.type == "cuda":
+        import torch
+
+        # the buffer's copy in a checkpoint is on the host, the rest on the GPU
+        host_parts = {k: v for k, v in parts.items() if k == "checkpoint"}
+        host = sum(host_parts.values())
+        on_gpu = {k: v for k, v in parts.items() if k != "checkpoint"}
+        gpu = torch.cuda.get_device_properties(device).total_memory
+        if total - host > fraction * gpu:
+            raise common.UserError(
+                f"config.agent needs about {memory.format_bytes(total - host)} of {device} "
+                f"memory ({_describe_parts(on_gpu, capacity)}): more than {fraction:.0%} of "
+                f"its {memory.format_bytes(gpu)}; " + _what_to_lower(parts))
+    physical = memory.physical_memory()
+    if physical and claimed + host > fraction * physical:
+        others = (f", beside {memory.format_bytes(claimed)} for the other runs of this process"
+                  if claimed else "")
+        raise common.UserError(
+            f"config.agent needs about {memory.format_bytes(host)} of memory "
+            f"({_describe_parts(host_parts, capacity)}){others}: more than {fraction:.0%} of this "
+            f"machine's {memory.format_bytes(physical)}; " + _what_to_lower(parts))
+    return host
+
+
+def _what_to_lower(parts: dict[str, int]) -> str:
+    big = max(parts, key=parts.get)
+    what = {"replay": "config.agent.buffer_size or buffer_episodes (the buffer holds at most "
+                      "config.total_steps transitions)",
+            "checkpoint": "config.agent.buffer_size or buffer_episodes (the buffer holds at "
+                          "most config.total_steps transitions)",
+            "batch": "config.agent.batch_size"}.get(big, "config.agent.hidden_sizes")
+    return (f"lower {what}, or allow a larger share with ${memory.FRACTION_ENV} (now "
+            f"{memory.max_fraction():g})")
+
+
+def bf16_warning(config) -> str | None:
+    """One warning line for a run that asks for bf16 on a CPU device without native bf16
+    (``smerl_dmc.cpu.has_native_bf16``): torch emulates it there, and training is much slower
+    than in fp32; None otherwise."""
+    if agents.family(config.method) != agents.DIVERSITY or not config.agent.get("bf16"):
+        return None
+    if _device(config).type != "cpu" or cpu.has_native_bf16():
+        return None
+    return (f"warning: config.agent.bf16=true, but this CPU, {cpu.describe()}, has no native "
+            "bf16 (AVX-512 BF16 or AMX): torch emulates bf16 here and training is much slower "
+            "than in fp32 (about 16x on an AVX2-only AMD EPYC, benchmarks/train_throughput.py);"
+            " --config.agent.bf16=false trains in fp32")
 
 
 class RunLock:
@@ -254,8 +405,51 @@ def completed(saved: dict) -> dict:
     return config_to_json(config_from_json(saved))
 
 
+def check_saved_config(saved: dict, path: str) -> None:
+    """Refuses (UserError naming ``path``) a saved config.json that cannot be the run's: no
+    task or method, or unknown ones, a seed that is not one, an agent section that is not one
+    of its method (``agents.method_mismatches``: e.g. ``method: "sac"`` beside a 5-latent gated
+    agent, a run relabelled by an edit) or that its method's config class refuses. Fields a
+    config.json written by earlier code lacks take their preset values (``config_from_json``)
+    and are never refused for being absent."""
+    restore = ("restore the run's own config.json (an edited config.json relabels the run "
+               "and everything computed from it)")
+    for key, valid in (("task", tasks.TASKS), ("method", configs.ALL_METHODS)):
+        if key not in saved:
+            raise common.UserError(f"{path} names no {key}; valid: {', '.join(valid)}; "
+                                   + restore)
+        if not isinstance(saved[key], str) or saved[key] not in valid:
+            raise common.UserError(f"{path}: unknown {key} {saved[key]!r}; valid: "
+                                   f"{', '.join(valid)}; " + restore)
+    seed = saved.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise common.UserError(f"{path}: seed {seed!r} is not a run seed (an integer in "
+                               f"0..{MAX_SEED}); " + restore)
+    if not isinstance(saved.get("agent", {}), Mapping):
+        raise common.UserError(f"{path}: agent is {saved['agent']!r}, not a section of "
+                               "settings; " + restore)
+    method = saved["method"]
+    agent = config_from_json(saved).agent.to_dict()
+    wrong = agents.method_mismatches(method, agent)
+    if wrong:
+        raise common.UserError(f"{path}: its agent section is not a {method} agent ("
+                               + ", ".join(wrong) + "); " + restore)
+    try:
+        agents.parse_agent_config(method, agent)
+    except (ValueError, TypeError) as e:
+        raise common.UserError(f"{path}: agent: {e}; " + restore) from None
+
+
+def read_run_config(workdir: str) -> dict:
+    """A run's saved config.json, checked (``check_saved_config``): what every launcher that
+    loads a run reads."""
+    saved = common.read_run_config(workdir)
+    check_saved_config(saved, config_path(workdir))
+    return saved
+
+
 def load_run_config(workdir: str) -> ml_collections.ConfigDict:
-    return config_from_json(common.read_run_config(workdir))
+    return config_from_json(read_run_config(workdir))
 
 
 def make_env(config, *, perturbation=None, level=0.0, seed=None, **extra):
@@ -264,11 +458,17 @@ def make_env(config, *, perturbation=None, level=0.0, seed=None, **extra):
     return tasks.load(config.task, perturbation=perturbation, level=level, seed=seed, **options)
 
 
-def make_agent(config, env):
-    """The run's agent (``agents.make_agent``). A RARL agent's adversary pushes the robot of the
-    training env only, through its hook (tasks/adversary.py); evaluation envs come from
-    make_env and never have one."""
-    return agents.make_agent(config, env, attach_adversary=tasks.attach_adversary)
+def make_agent(config, env, *, policy_only: bool = False):
+    """The run's agent (``agents.make_agent``), its replay buffer sized ``replay_capacity``
+    (at most ``total_steps``; with ``policy_only``, one transition: an agent built to act,
+    never to learn, needs none). A RARL agent's adversary pushes the robot of the training env
+    only, through its hook (tasks/adversary.py); evaluation envs come from make_env and never
+    have one."""
+    capacity = replay_capacity(config)
+    if capacity is not None and policy_only:
+        capacity = 1
+    return agents.make_agent(_agent_run_config(config, capacity), env,
+                             attach_adversary=tasks.attach_adversary)
 
 
 def policy_state(agent) -> dict:
@@ -287,12 +487,53 @@ def load_policy(workdir: str):
     if not os.path.exists(path):
         raise common.UserError(f"{workdir} has no trained policy ({path}); train it first")
     env = make_env(config, seed=0)
-    agent = make_agent(config, env)
+    agent = make_agent(config, env, policy_only=True)
     try:
-        load_policy_state(agent, checkpoint.load(path))
+        state = checkpoint.load(path)
+        _check_policy_matches(workdir, config, agent, state, path)
+        load_policy_state(agent, state)
     except checkpoint.CheckpointError as e:
         raise common.UserError(f"{path}: {e}") from None
     return agent
+
+
+def check_trained_method(workdir: str, config, state, path: str) -> None:
+    """Refuses a config.json whose method is not the one the agent state at ``path`` (a policy,
+    or a checkpoint's agent) was trained as (its agent config's ``method``)."""
+    trained = (state.get("config") or {}).get("method") if isinstance(state, Mapping) else None
+    if trained is not None and trained != config.method:
+        raise common.UserError(f"{config_path(workdir)} says method {config.method!r}, but "
+                               f"{path} holds a {trained!r} policy; config.json was edited or "
+                               "belongs to another run: restore the run's own config.json")
+
+
+def check_finished_policy(workdir: str, config) -> None:
+    """``check_trained_method`` against a finished run's policy.pt (when there is one)."""
+    path = policy_checkpoint(workdir)
+    if os.path.exists(path):
+        try:
+            state = checkpoint.load(path)
+        except checkpoint.CheckpointError as e:
+            raise common.UserError(f"{path}: {e}") from None
+        check_trained_method(workdir, config, state, path)
+
+
+def _check_policy_matches(workdir: str, config, agent, state, path: str) -> None:
+    """Refuses a config.json that disagrees with the policy trained under it: another method
+    than the policy's, or a task whose observations or actions have other sizes."""
+    if not isinstance(state, Mapping):
+        return  # (load_policy_state refuses it)
+    check_trained_method(workdir, config, state, path)
+    restore = ("config.json was edited or belongs to another run: restore the run's own "
+               "config.json")
+    sizes = {"observation": (state.get("observation_size"), agent.observation_size),
+             "action": (state.get("action_size"), agent.action_size)}
+    wrong = [f"{k}s of size {have} (the policy's: {saved})"
+             for k, (saved, have) in sizes.items() if saved is not None and saved != have]
+    if wrong:
+        raise common.UserError(f"{config_path(workdir)} says task {config.task!r}, with "
+                               + " and ".join(wrong) + f", which is not the task {path} was "
+                               "trained on; " + restore)
 
 
 def _eval_env(task_config_json: str, perturbation, options: dict, level: float, seed: int):

@@ -28,7 +28,7 @@ from absl import flags
 
 from agents import config as agents_config
 from launchers import common, configs, runs
-from smerl_dmc import checkpoint, evaluation, files
+from smerl_dmc import checkpoint, evaluation, files, memory
 from smerl_dmc.loop import EnvironmentLoop, NonFiniteError
 from smerl_dmc.metrics import CsvLogger
 
@@ -36,14 +36,33 @@ TRAIN_STATE = "launchers.train/1"
 FLAGS = flags.FLAGS
 
 
-def _truncate_metrics(path: str, env_steps: int) -> None:
-    """Drops rows written after the checkpoint a resumed run restarts from."""
+def _metric_rows(path: str, env_steps: int) -> int:
+    """Rows of ``metrics.csv`` at or before ``env_steps`` (0 for a missing or empty file)."""
     if not os.path.exists(path):
-        return
+        return 0
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows or "env_steps" not in rows[0]:
+        return 0
+    col = rows[0].index("env_steps")
+    count = 0
+    for r in rows[1:]:
+        try:
+            count += int(float(r[col])) <= env_steps
+        except (ValueError, IndexError):
+            continue
+    return count
+
+
+def _truncate_metrics(path: str, env_steps: int) -> int:
+    """Drops rows written after the checkpoint a resumed run restarts from; returns the rows
+    kept."""
+    if not os.path.exists(path):
+        return 0
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
     if not rows:
-        return
+        return 0
     header, body = rows[0], rows[1:]
     col = header.index("env_steps")
     kept = [r for r in body if int(float(r[col])) <= env_steps]
@@ -53,6 +72,7 @@ def _truncate_metrics(path: str, env_steps: int) -> None:
     buf = io.StringIO()
     csv.writer(buf).writerows(text_rows)
     common.atomic_write_text(path, buf.getvalue())
+    return len(kept)
 
 
 class _Tensorboard:
@@ -168,10 +188,16 @@ def _diverged(workdir: str, err, last_ckpt: int | None) -> common.RunFailed:
         "with other settings (e.g. a lower config.agent.learning_rate)")
 
 
-def prepare(config, workdir: str):
+def prepare(config, workdir: str, *, claimed: int = 0):
     """Checks a run's config and builds its environment and agent (UserError when they cannot
     be built); returns ``(env, agent)``, or None for a finished run (not retrained). Writes
-    nothing."""
+    nothing.
+
+    Before the agent allocates anything, its memory is estimated (``runs.check_memory``: the
+    replay buffer, sized at most ``total_steps``, its checkpoint copy and the networks) and a
+    run that would need more than half of this machine's memory (with ``claimed`` bytes of the
+    other runs of this process) is refused; an allocation that fails all the same is one
+    UserError too. bf16 on a CPU without native bf16 is trained, after a warning line."""
     runs.check_config(config)
     threads = int(config.agent.get("num_threads", 1))
     if threads > 0:  # 0 leaves torch's default
@@ -186,10 +212,75 @@ def prepare(config, workdir: str):
                                "--config.agent.threshold=<absolute return threshold>")
     try:
         env = runs.make_env(config, seed=int(config.seed))
+        needed = runs.check_memory(config, env, claimed=claimed)
+    except (ValueError, TypeError) as e:
+        raise common.UserError(str(e)) from None
+    warning = runs.bf16_warning(config)
+    if warning:
+        print(warning, file=sys.stderr, flush=True)
+    try:
         agent = runs.make_agent(config, env)
     except (ValueError, TypeError) as e:
         raise common.UserError(str(e)) from None
+    except (MemoryError, RuntimeError) as e:
+        failure = common.allocation_failure(e)
+        if failure is None:
+            raise
+        raise common.UserError(
+            f"the run's agent could not be allocated (about {memory.format_bytes(needed)} "
+            f"estimated): {failure}; free memory, or lower config.agent.buffer_size or "
+            "config.agent.hidden_sizes") from None
     return env, agent
+
+
+def _read_train_state(path: str) -> dict:
+    try:
+        state = checkpoint.load(path)
+    except checkpoint.CheckpointError as e:
+        raise common.UserError(f"{path}: {e}") from None
+    if not isinstance(state, dict) or state.get("kind") != TRAIN_STATE \
+            or not isinstance(state.get("loop"), dict):
+        raise common.UserError(f"{path}: not a launchers.train checkpoint")
+    return state
+
+
+def _check_resume(workdir: str, state: dict, config, metrics_path: str) -> str | None:
+    """Refuses (UserError, one line naming the files) to resume from a checkpoint the run's
+    files disagree with: another run's (its run id is not ``run.json``'s), one ahead of or
+    behind ``metrics.csv`` (the rows it was written after are not the file's rows up to its
+    step), or one past the run's budget. A checkpoint written before these fields existed is
+    checked only on what it holds. Returns the run's id (None: the directory has none yet)."""
+    path = runs.latest_checkpoint(workdir)
+    counters = state["loop"].get("counters") or {}
+    steps = state.get("env_steps", counters.get("env_steps"))
+    advice = ("refusing to resume from it: put back the run's own checkpoint and files, or "
+              "train in a new workdir")
+    if not isinstance(steps, int) or isinstance(steps, bool) \
+            or steps != counters.get("env_steps", steps):
+        raise common.UserError(f"{path}: its env steps ({steps!r}, loop "
+                               f"{counters.get('env_steps')!r}) are not a step count; {advice}")
+    if steps > int(config.total_steps):
+        raise common.UserError(f"{path} was written at env step {steps}, past this run's "
+                               f"config.total_steps={config.total_steps} "
+                               f"({runs.config_path(workdir)}): it is another run's; {advice}")
+    runs.check_trained_method(workdir, config, state["loop"].get("agent"), path)
+    run_id, saved_id = runs.read_run_id(workdir), state.get("run_id")
+    if saved_id is not None and saved_id != run_id:
+        have = (f"{runs.run_id_path(workdir)} names run {run_id}" if run_id is not None
+                else f"{runs.run_id_path(workdir)} is missing")
+        raise common.UserError(f"{path} was written by run {saved_id}, but {have}: the "
+                               f"checkpoint is not this run's; {advice}")
+    rows = state.get("metric_rows")
+    if rows is not None:
+        have = _metric_rows(metrics_path, steps)
+        if have != rows:
+            where = "ahead of" if have < rows else "behind"
+            raise common.UserError(
+                f"{path} was written at env step {steps} after {rows} rows of metrics, but "
+                f"{metrics_path} has {have} rows up to that step: the checkpoint is {where} "
+                f"the metrics (not this run's latest checkpoint, or another metrics.csv); "
+                + advice)
+    return run_id
 
 
 def _already_trained(workdir: str) -> dict:
@@ -250,10 +341,18 @@ class RunWriter:
             return
         wanted = runs.config_to_json(config)
         if fresh and os.path.exists(runs.config_path(workdir)) \
-                and runs.completed(common.read_run_config(workdir)) != wanted:
+                and runs.completed(runs.read_run_config(workdir)) != wanted:
             # another process started this directory meanwhile, with another config
             raise common.UserError(f"{workdir} was started with another config; resume it "
                                    "without --config overrides")
+        self.ckpt_path = ckpt_path = runs.latest_checkpoint(workdir)
+        metrics_path = os.path.join(workdir, "metrics.csv")
+        state = None
+        if resume and os.path.exists(ckpt_path):
+            # read and checked before anything is written: a checkpoint that is not this run's
+            # latest one is refused with the directory as it was
+            state = _read_train_state(ckpt_path)
+            self.run_id = _check_resume(workdir, state, config, metrics_path)
         ckpt_dir = os.path.join(workdir, "checkpoints")
         for stale in files.remove_stale_temps(workdir) + files.remove_stale_temps(ckpt_dir):
             print(f"{workdir}: removed {os.path.basename(stale)} (left by an interrupted "
@@ -261,26 +360,26 @@ class RunWriter:
         os.makedirs(ckpt_dir, exist_ok=True)
         common.atomic_write_json(runs.config_path(workdir), wanted)
 
-        self.ckpt_path = ckpt_path = runs.latest_checkpoint(workdir)
-        metrics_path = os.path.join(workdir, "metrics.csv")
         self.recent = recent = collections.deque(maxlen=10)
         start_steps = 0
         self.last_ckpt = None
+        self.metric_rows = 0  # rows in metrics.csv: each checkpoint records how many
         self.loop = loop = EnvironmentLoop(env, agent)
-        if resume and os.path.exists(ckpt_path):
+        if state is not None:
             try:
-                state = checkpoint.load(ckpt_path)
-                if not isinstance(state, dict) or state.get("kind") != TRAIN_STATE:
-                    raise checkpoint.CheckpointError("not a launchers.train checkpoint")
                 loop.load_state_dict(state["loop"])
             except checkpoint.CheckpointError as e:
                 raise common.UserError(f"{ckpt_path}: {e}") from None
             recent.extend(state["recent_returns"])
             start_steps = self.last_ckpt = loop.env_steps
-            _truncate_metrics(metrics_path, start_steps)
+            self.metric_rows = _truncate_metrics(metrics_path, start_steps)
+            if self.run_id is None:  # a run directory from before run ids: it gets one now
+                self.run_id = runs.write_run_id(workdir)
             print(f"{workdir}: resuming at step {start_steps}", file=sys.stderr)
-        elif os.path.exists(metrics_path):
-            os.unlink(metrics_path)
+        else:  # from step 0: a new run, with a new identity
+            if os.path.exists(metrics_path):
+                os.unlink(metrics_path)
+            self.run_id = runs.write_run_id(workdir)
         self.code_starts = runs.record_code_start(workdir, start_steps)
         csv_log = self.csv_log = CsvLogger(metrics_path)
         tb = self.tb = _Tensorboard(os.path.join(workdir, "tb"), purge_step=start_steps or None)
@@ -288,6 +387,7 @@ class RunWriter:
         def on_episode(row):
             recent.append(row["task_return"])
             csv_log.write({"row": "episode", **row})
+            self.metric_rows += 1
             tb.episode(row)
 
         loop.on_episode = on_episode
@@ -319,6 +419,7 @@ class RunWriter:
             self.csv_log.write({"row": "interval", "env_steps": loop.env_steps,
                                 "episode": loop.episodes, "steps_per_second": sps,
                                 "recent_return": mean_ret, "wall_time": loop.wall_time})
+            self.metric_rows += 1
             if self.progress:
                 eta = (total - loop.env_steps) / max(sps, 1e-9)
                 print(f"[{self.label}] {loop.env_steps}/{total} "
@@ -329,8 +430,11 @@ class RunWriter:
         if loop.env_steps % self.ckpt_every == 0 or loop.env_steps == total:
             if self.before_checkpoint is not None:
                 self.before_checkpoint()
+            # what the checkpoint was written with, checked when a run resumes from it
+            # (_check_resume): the run's identity, its env steps and its metric rows
             state = {"kind": TRAIN_STATE, "loop": loop.state_dict(),
-                     "recent_returns": list(self.recent)}
+                     "recent_returns": list(self.recent), "run_id": self.run_id,
+                     "env_steps": loop.env_steps, "metric_rows": self.metric_rows}
             bad = _nonfinite_tensor(state["loop"]["agent"], "agent")
             if bad:  # never overwrite the last finite checkpoint with a diverged state
                 raise NonFiniteError(loop.env_steps, bad[0], bad[1])
@@ -386,13 +490,15 @@ def run_config(workdir: str, task: str | None, method: str | None, seed: int | N
     """The config a run trains with: the saved one of an existing run directory (the command
     must agree with it), or the preset of (task, method) with ``seed`` and ``overrides``."""
     if os.path.exists(runs.config_path(workdir)):
-        saved = common.read_run_config(workdir)
+        saved = runs.read_run_config(workdir)
         for name in ("task", "method", "seed"):
             given = {"task": task, "method": method, "seed": seed}[name]
             if given is not None and given != saved[name]:
                 raise common.UserError(f"{workdir} holds a run with {name}={saved[name]!r}, "
                                        f"not {given!r}")
         config = runs.config_from_json(saved)
+        if runs.is_finished(workdir):  # (not retrained: its policy is all there is to check)
+            runs.check_finished_policy(workdir, config)
         if overrides:
             config = common.apply_overrides(config, overrides)
             if runs.is_finished(workdir):

@@ -39,6 +39,8 @@ from typing import Any
 import dm_env
 import numpy as np
 
+from smerl_dmc import processes
+
 # Episode seeds are derived from (base seed, level index, phase, latent, episode): selection and
 # reporting episodes never share a seed, so reported episodes are fresh ones.
 SELECT_PHASE = 0
@@ -395,13 +397,26 @@ def evaluate_level_budgeted(
 _WORKER: dict[str, Any] = {}
 
 
-def _worker_init(make_env, make_policy, num_threads: int) -> None:
+def _worker_init(make_env, make_policy, num_threads: int, parent_pid: int | None = None) -> None:
+    # first of all: a worker ends with its parent, SIGKILL of the parent included (it would
+    # otherwise finish its level, holding its policy's memory, for nobody)
+    if parent_pid is not None:
+        processes.die_with_parent(parent_pid)
     import torch
 
     torch.set_num_threads(num_threads)
     _WORKER["make_env"] = make_env
     _WORKER["cache"] = EnvCache(make_env)  # one per worker: its environments serve every level
     _WORKER["policy"] = make_policy()
+
+
+def worker_pool(workers: int, make_env, make_policy) -> futures.ProcessPoolExecutor:
+    """The evaluation's worker processes (spawned, one torch thread each), each with its own
+    environment cache and policy (``make_policy()``); each dies with this process
+    (``smerl_dmc.processes.die_with_parent``: no orphaned worker outlives a killed parent)."""
+    ctx = multiprocessing.get_context("spawn")
+    return futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                       initargs=(make_env, make_policy, 1, os.getpid()))
 
 
 def _level(make_env, policy, level, level_index, cache, kwargs) -> dict:
@@ -461,9 +476,7 @@ def evaluate_perturbation(
     else:
         workers = workers or os.cpu_count() or 1
         workers = max(1, min(workers, len(levels)))
-        ctx = multiprocessing.get_context("spawn")
-        with futures.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                         initargs=(make_env, make_policy, 1)) as pool:
+        with worker_pool(workers, make_env, make_policy) as pool:
             jobs = {pool.submit(_evaluate_level_in_worker, level, i, kwargs): i
                     for i, level in enumerate(levels)}
             for done, job in enumerate(futures.as_completed(jobs), start=1):

@@ -98,6 +98,13 @@ class ReplayBuffer:
         self.running_return = 0.0     # task return of the running episode so far
 
     # ----------------------------------------------------------------------------- sizes
+    @staticmethod
+    def nbytes_for(capacity: int, obs_dim: int, action_dim: int) -> int:
+        """Bytes a buffer of ``capacity`` transitions allocates: its float32 rows (``2 obs +
+        action + 2`` columns), latent and episode ids (int64), and the per-episode return
+        (float64), completion flag (bool) and start (int64) tables."""
+        return int(capacity) * (4 * (2 * int(obs_dim) + int(action_dim) + 2) + 8 + 8 + 8 + 1 + 8)
+
     @property
     def size(self) -> int:
         """Transitions stored (completed episodes and the running one)."""
@@ -227,11 +234,22 @@ class ReplayBuffer:
         }
 
     def load_state_dict(self, state: dict) -> None:
-        for key in ("capacity", "obs_dim", "action_dim", "max_episodes"):
+        """Restores a ``state_dict()``. Its capacity may differ from this buffer's only where
+        neither buffer ever wrapped around: every transition the checkpoint stored sits at the
+        same slot in both, so they hold and sample the very same transitions (a run's buffer is
+        sized at most its ``total_steps``, launchers/runs.py; a checkpoint written before that
+        clip holds a larger, never-filled buffer)."""
+        for key in ("obs_dim", "action_dim", "max_episodes"):
             if state[key] != getattr(self, key):
                 raise ValueError(f"replay buffer {key} differs: checkpoint {state[key]}, "
                                  f"buffer {getattr(self, key)}")
-        n, n_ep = state["data"].shape[0], state["episode_return"].shape[0]
+        if state["capacity"] != self.capacity \
+                and int(state["total_added"]) > min(int(state["capacity"]), self.capacity):
+            raise ValueError(f"replay buffer capacity differs: checkpoint {state['capacity']}, "
+                             f"buffer {self.capacity} (and the checkpoint's buffer holds "
+                             f"{int(state['total_added'])} transitions)")
+        n = state["data"].shape[0]
+        n_ep = min(state["episode_return"].shape[0], self.capacity)
         self.data.zero_()
         self.latent.zero_()
         self.episode.zero_()
@@ -240,10 +258,10 @@ class ReplayBuffer:
         self.data[:n].copy_(state["data"])
         self.latent[:n].copy_(state["latent"])
         self.episode[:n].copy_(state["episode"])
-        self.episode_return[:n_ep].copy_(state["episode_return"])
-        self.episode_complete[:n_ep].copy_(state["episode_complete"])
+        self.episode_return[:n_ep].copy_(state["episode_return"][:n_ep])
+        self.episode_complete[:n_ep].copy_(state["episode_complete"][:n_ep])
         self.episode_start[:] = 0
-        self.episode_start[:n_ep] = state["episode_start"].numpy()
+        self.episode_start[:n_ep] = state["episode_start"][:n_ep].numpy()
         self.total_added = int(state["total_added"])
         self.num_episodes = int(state["num_episodes"])
         self.running_length = int(state["running_length"])

@@ -6,6 +6,7 @@ import math
 import os
 import re
 import resource
+import shutil
 import signal
 import stat
 import subprocess
@@ -429,3 +430,458 @@ def test_checkpoint_errors_never_advise_weights_only_false(tmp_path):
     assert "weights_only" not in message and "\x1b" not in message
     assert "never unpickled" in message and "system" in message
     assert "\n" not in message
+
+
+# 9: memory is estimated before anything is allocated ----------------------------------------
+
+@pytest.mark.parametrize("config, part", [
+    ({"agent.buffer_size": 1_000_000_000, "total_steps": 1_000_000_000},
+     "replay buffer of 1,000,000,000 transitions"),
+    ({"agent.buffer_size": 10 ** 12, "total_steps": 10 ** 12},
+     "replay buffer of 1,000,000,000,000 transitions"),
+    ({"agent.hidden_sizes": "100000,100000"}, "networks and optimiser 670.6 GiB"),
+])
+def test_a_run_that_cannot_fit_in_memory_is_refused_before_anything_is_allocated(
+        tmp_path, config, part):
+    from smerl_dmc import memory
+
+    wd = tmp_path / "run"
+    proc = launch("train", *SAC, f"--workdir={wd}", config={**TINY, **config}, check=False)
+    line = error_line(proc)
+    assert "of memory (" in line and part in line, line
+    assert f"more than 50% of this machine's {memory.format_bytes(memory.physical_memory())}" \
+        in line
+    assert not wd.exists()
+
+
+def test_the_replay_buffer_holds_at_most_total_steps(tmp_path):
+    from launchers import configs, runs, train
+    from smerl_dmc import memory
+    from smerl_dmc.replay import ReplayBuffer
+
+    config = configs.get_config("nav2d", "sac")
+    config.total_steps, config.agent.buffer_size = 200, 100_000_000
+    # what this command allocated before the clip: 6.1 GiB for a run that stores 200 steps
+    assert memory.format_bytes(ReplayBuffer.nbytes_for(100_000_000, 2, 2)) == "6.1 GiB"
+    env, agent = train.prepare(config, str(tmp_path / "run"))
+    assert agent.buffer.capacity == runs.replay_capacity(config) == 200
+    parts = runs.memory_estimate(config, env)
+    assert parts["replay"] == ReplayBuffer.nbytes_for(200, 2, 2) == \
+        agent.buffer.data.numel() * 4 + 200 * (8 + 8 + 8 + 1 + 8)
+    assert sum(parts.values()) < 2 * 2 ** 20
+    # a buffer that fits is left as it is; an agent built only to act gets one transition
+    config.agent.buffer_size = 150
+    assert runs.make_agent(config, env).buffer.capacity == 150
+    assert runs.make_agent(config, env, policy_only=True).buffer.capacity == 1
+    assert not (tmp_path / "run").exists()
+
+
+def _networks(agent):
+    return {**{f"policy.{k}": v for k, v in agent.policy_net.state_dict().items()},
+            **{f"critic.{k}": v for k, v in agent.critic.state_dict().items()},
+            **{f"discriminator.{k}": v for k, v in agent.discriminator.state_dict().items()}}
+
+
+@pytest.mark.parametrize("method", ["smerl", "sac_diayn"])
+def test_clipping_the_buffer_to_total_steps_changes_no_number(tmp_path, method):
+    """A buffer at least as large as the transitions a run stores never wraps: the clipped
+    buffer, the preset's larger one and a resume of the larger one's checkpoint into the
+    clipped one train bit for bit alike. The golden-fingerprint runs (benchmarks/fingerprint.py)
+    have such buffers: nav2d's preset holds 1000 episodes of 100 steps, more than their 1500
+    steps; cheetah_goal's 1000 episodes of 1000."""
+    from agents import make_agent
+    from launchers import configs, runs
+    from smerl_dmc.loop import EnvironmentLoop
+
+    config = configs.get_config("nav2d", method)
+    config.total_steps = 300
+    config.agent.learning_starts, config.agent.batch_size, config.agent.r_sac = 50, 32, -8.0
+    preset = config.agent.buffer_episodes * config.agent.max_episode_steps
+    assert runs.replay_capacity(config) == 300 < preset
+
+    def build(capacity=None):
+        env = runs.make_env(config, seed=0)
+        if capacity is None:
+            return EnvironmentLoop(env, runs.make_agent(config, env))  # clipped
+        section = {**config.agent.to_dict(), "buffer_size": capacity}
+        return EnvironmentLoop(env, make_agent({"method": method, "seed": 0, "agent": section},
+                                               env))
+
+    clipped, large, resumed = build(), build(preset), build()
+    clipped.run(300)
+    large.run(150)
+    checkpoint.save(tmp_path / "latest.pt", large.state_dict())  # written before the clip
+    resumed.load_state_dict(checkpoint.load(tmp_path / "latest.pt"))
+    large.run(150)
+    resumed.run(150)
+    assert (clipped.agent.buffer.capacity, large.agent.buffer.capacity,
+            resumed.agent.buffer.capacity) == (300, preset, 300)
+    reference = _networks(clipped.agent)
+    for other in (large.agent, resumed.agent):
+        assert other.num_updates == clipped.agent.num_updates > 0
+        theirs = _networks(other)
+        assert all(torch.equal(reference[k], theirs[k]) for k in reference)
+        assert torch.equal(other.buffer.data[:300], clipped.agent.buffer.data[:300])
+        assert torch.equal(other.buffer.episode_return[:300],
+                           clipped.agent.buffer.episode_return[:300])
+
+
+def test_an_allocation_that_fails_is_one_error_line(tmp_path):
+    """The estimate passes (a buffer of 5e7 transitions, 6 GiB with its checkpoint copy), but
+    the process may not have that much (RLIMIT_AS): torch's allocator fails, in one line."""
+    wd = tmp_path / "run"
+    cmd = [sys.executable, "-m", "launchers.train", *SAC, f"--workdir={wd}",
+           *[f"--config.{k}={v}" for k, v in {**TINY, "total_steps": 50_000_000,
+                                              "agent.buffer_size": 50_000_000}.items()]]
+    env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1")
+    limit = 3 * 2 ** 30  # the interpreter, torch and MuJoCo fit; the buffer (3 GiB) does not
+
+    def small_memory():
+        resource.setrlimit(resource.RLIMIT_AS, (limit, limit))
+
+    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True, timeout=300,
+                          preexec_fn=small_memory)
+    line = error_line(proc)
+    assert "the run's agent could not be allocated (about 6.1 GiB estimated)" in line, line
+    assert not wd.exists()
+
+
+# 10: evaluation workers, sweep and reproduce children die with their parent ------------------
+
+_EVAL_DRIVER = '''
+import os, sys, time
+sys.path.insert(0, {root!r})
+from smerl_dmc import evaluation
+
+MARKS = {marks!r}
+
+class Policy:
+    num_latents = 1
+
+def make_policy():  # runs in each worker, after its initializer's other steps
+    open(os.path.join(MARKS, str(os.getpid())), "w").close()
+    return Policy()
+
+def make_env(level, seed):  # a level that takes minutes, like a real one
+    time.sleep(300)
+
+if __name__ == "__main__":
+    evaluation.evaluate_perturbation(make_env, [0.0, 1.0], make_policy=make_policy,
+                                     n_select=1, n_report=1, workers=2)
+'''
+
+
+def _alive(pid):
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"  # a zombie has ended
+    except FileNotFoundError:
+        return False
+
+
+def _wait_gone(pids, seconds):
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < seconds and any(_alive(p) for p in pids):
+        time.sleep(0.05)
+    return time.perf_counter() - t0
+
+
+def _kill_leftovers(pids):
+    for pid in pids:
+        if _alive(pid):
+            os.kill(pid, signal.SIGKILL)
+
+
+def test_evaluation_workers_die_with_their_parent(tmp_path):
+    marks = tmp_path / "workers"
+    marks.mkdir()
+    script = tmp_path / "driver.py"
+    script.write_text(_EVAL_DRIVER.format(root=ROOT, marks=str(marks)))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=str(tmp_path),
+                              env=dict(os.environ, OMP_NUM_THREADS="1"))
+    workers = []
+    try:
+        deadline = time.time() + 120
+        while len(os.listdir(marks)) < 2 and time.time() < deadline:
+            assert parent.poll() is None, "the driver ended"
+            time.sleep(0.05)
+        workers = [int(p) for p in os.listdir(marks)]
+        assert len(workers) == 2 and all(_alive(p) for p in workers)
+        time.sleep(0.5)  # both are inside their level now, asleep for minutes
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        seconds = _wait_gone(workers, 10)
+        assert not any(_alive(p) for p in workers), f"workers outlived their parent by {seconds}s"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        _kill_leftovers(workers)
+
+
+_SWEEP_DRIVER = '''
+import sys
+sys.path.insert(0, {root!r})
+from launchers import backends, pool
+
+job = pool.Job("sleeper", [sys.executable, "-c", "import time; time.sleep(300)"], {log!r})
+backends.LocalBackend(1).run([job])  # what launchers.sweep and launchers.reproduce run
+'''
+
+
+def _children(pid):
+    out = []
+    for entry in os.listdir("/proc"):
+        if entry.isdigit():
+            try:
+                with open(f"/proc/{entry}/stat") as f:
+                    if int(f.read().rsplit(")", 1)[1].split()[1]) == pid:
+                        out.append(int(entry))
+            except (FileNotFoundError, ProcessLookupError, ValueError, IndexError):
+                continue
+    return out
+
+
+def test_sweep_and_reproduce_children_die_with_their_parent(tmp_path):
+    script = tmp_path / "driver.py"
+    script.write_text(_SWEEP_DRIVER.format(root=ROOT, log=str(tmp_path / "job.log")))
+    parent = subprocess.Popen([sys.executable, str(script)], cwd=str(tmp_path))
+    children = []
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            children = [c for c in _children(parent.pid) if _alive(c)]
+            # the job runs once launchers.with_parent has exec'd it
+            if children and "time.sleep" in open(f"/proc/{children[0]}/cmdline").read():
+                break
+            time.sleep(0.05)
+        assert children, "the job never started"
+        parent.send_signal(signal.SIGKILL)
+        parent.wait()
+        seconds = _wait_gone(children, 10)
+        assert not any(_alive(c) for c in children), f"children outlived it by {seconds}s"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+        _kill_leftovers(children)
+
+
+# 11: a checkpoint that is not the run's latest one is refused --------------------------------
+
+def _train_until(workdir, steps, config):
+    """Trains a run up to ``steps`` (its checkpoints and metrics as ``train`` writes them) and
+    leaves it unfinished there, as a kill right after that checkpoint would."""
+    from launchers import runs, train
+
+    env, agent = train.prepare(config, workdir)
+    os.makedirs(workdir, exist_ok=True)
+    with runs.RunLock(workdir):
+        run = train.RunWriter(config, workdir, env, agent, resume=False, progress=False,
+                              fresh=True)
+        while run.loop.env_steps < steps:
+            run.loop.run(run.next_stop() - run.loop.env_steps)
+            run.at_stop()
+        run.tb.close()
+
+
+def _snapshot(workdir):
+    out = {}
+    for dirpath, _, names in os.walk(workdir):
+        for name in names:
+            path = os.path.join(dirpath, name)
+            out[os.path.relpath(path, workdir)] = open(path, "rb").read()
+    return out
+
+
+@pytest.fixture(scope="module")
+def unfinished(tmp_path_factory):
+    """Two runs of one config: ``early`` stopped at step 200, ``later`` at step 400."""
+    from launchers import configs
+
+    config = configs.get_config("nav2d", "sac")
+    for key, value in TINY.items():
+        _set(config, key, value)
+    root = tmp_path_factory.mktemp("unfinished")
+    _train_until(str(root / "early"), 200, config)
+    _train_until(str(root / "later"), 400, config)
+    return root
+
+
+def _set(config, key, value):
+    from launchers import common
+
+    common.apply_overrides(config, {key: str(value)})
+
+
+def _copy(src, dst):
+    shutil.copytree(src, dst)
+    return str(dst)
+
+
+def test_a_checkpoint_of_another_run_is_refused_and_nothing_is_written(unfinished, tmp_path):
+    wd = _copy(unfinished / "early", tmp_path / "run")
+    shutil.copy(unfinished / "later" / "checkpoints" / "latest.pt",
+                os.path.join(wd, "checkpoints", "latest.pt"))
+    before = _snapshot(wd)
+    line = error_line(launch("train", f"--workdir={wd}", "--resume", check=False))
+    ids = {name: json.load(open(unfinished / name / "run.json"))["run_id"]
+           for name in ("early", "later")}
+    assert ids["early"] != ids["later"]
+    assert f"{wd}/checkpoints/latest.pt was written by run {ids['later']}, but " \
+           f"{wd}/run.json names run {ids['early']}" in line
+    assert _snapshot(wd) == before  # refused before anything was written
+
+
+def test_a_checkpoint_ahead_of_the_metrics_is_refused(unfinished, tmp_path):
+    """The run's own latest.pt (step 400) beside the metrics.csv it had at step 200: resuming
+    would "finish" the run with the rows of steps 200-400 missing."""
+    wd = _copy(unfinished / "later", tmp_path / "run")
+    early_rows = len(read_metrics(unfinished / "early" / "metrics.csv"))
+    late_rows = len(read_metrics(unfinished / "later" / "metrics.csv"))
+    assert early_rows < late_rows
+    shutil.copy(unfinished / "early" / "metrics.csv", os.path.join(wd, "metrics.csv"))
+    before = _snapshot(wd)
+    line = error_line(launch("train", f"--workdir={wd}", "--resume", check=False))
+    assert (f"{wd}/checkpoints/latest.pt was written at env step 400 after {late_rows} rows of "
+            f"metrics, but {wd}/metrics.csv has {early_rows} rows up to that step: the "
+            "checkpoint is ahead of the metrics") in line
+    assert _snapshot(wd) == before
+    # and one behind them: rows the checkpoint never saw, at steps it claims
+    rows = open(os.path.join(unfinished, "later", "metrics.csv")).read().splitlines()
+    open(os.path.join(wd, "metrics.csv"), "w").write("\n".join(rows + rows[1:3]) + "\n")
+    line = error_line(launch("train", f"--workdir={wd}", "--resume", check=False))
+    assert "the checkpoint is behind the metrics" in line
+
+
+def test_a_checkpoint_written_before_the_identity_fields_still_resumes(unfinished, tmp_path):
+    from launchers import configs, runs, train
+
+    wd = _copy(unfinished / "early", tmp_path / "run")
+    path = os.path.join(wd, "checkpoints", "latest.pt")
+    state = checkpoint.load(path)
+    assert {state["env_steps"], state["loop"]["counters"]["env_steps"]} == {200}
+    for key in ("run_id", "env_steps", "metric_rows"):  # as earlier code wrote it
+        del state[key]
+    checkpoint.save(path, state)
+    os.unlink(os.path.join(wd, "run.json"))
+    final = train.train(runs.load_run_config(wd), wd, resume=True, progress=False)
+    assert final["env_steps"] == TINY["total_steps"]
+    assert runs.read_run_id(wd) is not None  # it has an identity now
+    assert checkpoint.load(path)["run_id"] == runs.read_run_id(wd)
+    # the same run resumed from its own checkpoint: the same numbers as one trained whole
+    whole = str(tmp_path / "whole")
+    config = configs.get_config("nav2d", "sac")
+    for key, value in TINY.items():
+        _set(config, key, value)
+    reference = train.train(config, whole, progress=False)
+    assert final["latent_returns"] == reference["latent_returns"]
+    assert read_metrics(os.path.join(wd, "metrics.csv")) == \
+        read_metrics(os.path.join(whole, "metrics.csv"))
+
+
+# 12: an edited config.json is refused on every load ------------------------------------------
+
+@pytest.fixture(scope="module")
+def smerl_run(tmp_path_factory):
+    wd = str(tmp_path_factory.mktemp("smerl") / "smerl-s0")
+    launch("train", "--task=nav2d", "--method=smerl", "--seed=0", "--progress=false",
+           f"--workdir={wd}", config={**TINY, "total_steps": 200, "agent.r_sac": -8.0})
+    return wd
+
+
+def _edited(smerl_run, tmp_path, edit):
+    wd = _copy(smerl_run, tmp_path / "edited")
+    path = os.path.join(wd, "config.json")
+    config = json.load(open(path))
+    edit(config)
+    open(path, "w").write(json.dumps(config))
+    return wd
+
+
+def _sac_agent(config):
+    config["method"] = "sac"
+    config["agent"].update(method="sac", num_latents=1, gate=False, alpha=0.0)
+
+
+EVERY_LOADER = ("evaluate", "record", "train")
+
+
+@pytest.mark.parametrize("edit, message, loaders", [
+    (lambda c: c.update(method="sac"),
+     "config.json: its agent section is not a sac agent (agent.method='smerl', "
+     "agent.num_latents=5 (the preset's 1: 1 (one policy)), agent.gate=True (the preset's "
+     "False), agent.alpha=10.0 (the preset's 0.0: 0)", EVERY_LOADER),
+    (_sac_agent, "config.json says method 'sac', but ", EVERY_LOADER),  # (its policy says)
+    (lambda c: c.update(method="bogus"), "config.json: unknown method 'bogus'; valid: sac, ",
+     ("evaluate",)),
+    (lambda c: c.pop("task"), "config.json names no task; valid: nav2d, ", ("evaluate",)),
+    (lambda c: c.update(seed="zero"), "config.json: seed 'zero' is not a run seed",
+     ("evaluate",)),
+    (lambda c: c["agent"].update(gate=False), "is not a smerl agent (agent.gate=False",
+     ("evaluate",)),
+])
+def test_an_edited_config_json_is_refused_on_every_load(smerl_run, tmp_path, edit, message,
+                                                        loaders):
+    wd = _edited(smerl_run, tmp_path, edit)
+    before = _snapshot(wd)
+    args = {"evaluate": ["--perturbation=wall"], "record": [], "train": ["--resume"]}
+    for module in loaders:
+        line = error_line(launch(module, f"--workdir={wd}", *args[module], check=False))
+        assert message in line, (module, line)
+        assert "restore the run's own config.json" in line
+    assert _snapshot(wd) == before
+
+
+def test_a_config_json_of_another_task_is_refused_against_the_policy(smerl_run, tmp_path):
+    from launchers import common, runs
+
+    wd = _edited(smerl_run, tmp_path, lambda c: c.update(task="cheetah_goal"))
+    with pytest.raises(common.UserError) as info:
+        runs.load_policy(wd)
+    assert "config.json says task 'cheetah_goal', with observations of size 17 (the " \
+        "policy's: 2) and actions of size 6 (the policy's: 2), which is not the task" \
+        in str(info.value)
+
+
+def test_every_committed_run_loads_through_the_checked_path():
+    """results/ holds runs written by earlier code (config.json files without newer fields):
+    every one loads, and so does every committed policy."""
+    import glob
+
+    from launchers import runs
+
+    paths = sorted(glob.glob(os.path.join(ROOT, "results", "**", "config.json"),
+                             recursive=True))
+    assert len(paths) >= 79
+    policies = 0
+    for path in paths:
+        workdir = os.path.dirname(path)
+        config = runs.load_run_config(workdir)
+        assert config.task and config.method
+        if os.path.exists(runs.policy_checkpoint(workdir)):
+            agent = runs.load_policy(workdir)
+            assert agent.num_latents == config.agent.get("num_latents", 1)
+            policies += 1
+    assert policies >= 70
+
+
+# 13: bf16 on a CPU without native bf16 warns --------------------------------------------------
+
+@pytest.mark.parametrize("native, bf16, warned", [
+    (False, True, True), (True, True, False), (False, False, False)])
+def test_bf16_on_a_cpu_without_native_bf16_warns_in_one_line(tmp_path, capsys, monkeypatch,
+                                                            native, bf16, warned):
+    from launchers import configs, train
+    from smerl_dmc import cpu
+
+    monkeypatch.setattr(cpu, "has_native_bf16", lambda sig=None: native)
+    config = configs.get_config("nav2d", "sac")
+    config.total_steps, config.agent.bf16, config.agent.device = 100, bf16, "cpu"
+    capsys.readouterr()
+    assert train.prepare(config, str(tmp_path / "run")) is not None
+    lines = [line for line in capsys.readouterr().err.splitlines() if line]
+    if warned:
+        assert len(lines) == 1 and lines[0].startswith("warning: config.agent.bf16=true")
+        assert cpu.describe() in lines[0] and "emulates bf16" in lines[0]
+        assert "much slower than in fp32" in lines[0]
+    else:
+        assert lines == []
