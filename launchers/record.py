@@ -3,8 +3,10 @@
     python -m launchers.record --workdir=DIR [--perturbation=obstacle --level=0.2] [--out=F.rrd]
 
 Writes ``F.rrd`` (default ``DIR/recordings/<perturbation>_<level>.rrd``) and, beside it,
-``F.paths.npz`` (each latent's torso/point path, used by the report's path figure). Open the
-recording with ``rerun F.rrd``.
+``F.paths.npz`` (each latent's torso/point path, used by the report's path figure) and
+``F.overlay.png`` (the recording's overlay view drawn with matplotlib: every latent's path with
+the goal and the perturbation, for reports; docs/recordings.md). Open the recording with
+``rerun F.rrd``: its first screen overlays every latent.
 """
 
 from __future__ import annotations
@@ -25,6 +27,11 @@ FLAGS = flags.FLAGS
 def default_path(workdir: str, perturbation: str | None, level: float) -> str:
     name = "train" if perturbation is None else f"{perturbation}_{level:g}"
     return os.path.join(workdir, "recordings", f"{name}.rrd")
+
+
+def beside(out: str, suffix: str) -> str:
+    """``F.rrd`` -> ``F<suffix>`` (``F.paths.npz``, ``F.overlay.png``)."""
+    return (out[:-4] if out.endswith(".rrd") else out) + suffix
 
 
 def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
@@ -68,7 +75,11 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
         properties={"task": config.task, "method": config.method, "seed": config.seed,
                     "perturbation": perturbation, "condition": condition, "level": level,
                     "options": dict(options), "workdir": workdir})
-    paths = out[:-4] + ".paths.npz" if out.endswith(".rrd") else out + ".paths.npz"
+    where = "training task" if condition is None else f"{condition}, level {level:g}"
+    figure = recording.write_overlay_figure(
+        beside(out, ".overlay.png"), rollouts, dt=env.control_timestep,
+        title=f"{config.task} / {config.method} seed {config.seed}: {where}")
+    paths = beside(out, ".paths.npz")
     # (2D tasks) the outlines of the perturbation's boxes, world xy: the report draws them
     outlines = rollouts[0].wall_outlines if rollouts else []
     with files.atomic_open(paths, "wb") as f:
@@ -80,6 +91,7 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
     for r in rollouts:
         print(f"  z={r.latent}: {r.num_steps} steps, return {r.task_return:.2f}", file=sys.stderr)
     print(f"wrote {out}; open it with: rerun {out}", file=sys.stderr)
+    print(f"wrote {figure} (the overlay of every latent)", file=sys.stderr)
     return out
 
 

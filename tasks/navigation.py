@@ -4,6 +4,13 @@ Start (0, 0), goal (3.5, 3.5), action in [-1, 1]^2 = displacement per control st
 [-4, 4]^2, reward ``-|p - goal|`` after the step, terminate when ``|p - goal| <= 0.5``, 100 steps.
 Observation ``point/position`` = (x, y). Control dt 0.1 s = 5 physics steps of 0.02 s (the time
 scale is arbitrary for a kinematic task; this one keeps wall contacts stiff, docs/tasks.md).
+
+Test worlds of one's own (``tasks.load("nav2d", boxes=[...], start=(x, y))``, docs/tasks.md):
+``boxes`` are static boxes of the task's world, built by the same prop as the barrier and the
+walls (``tasks.perturbations.Walls``: frictionless, near-hard contact, as high as the barrier);
+``start`` displaces the point's start. Both are validated here (``parse_start``,
+``parse_boxes``). The barrier and the walls stay where they are in the default world: they are
+defined on the default start-goal line (``Nav2D.reference_line``), not on ``start``.
 """
 
 from __future__ import annotations
@@ -12,8 +19,10 @@ import math
 
 import numpy as np
 
+from tasks import detour
 from tasks.arenas import SUITE_FLOOR_FRICTION, PlanarArena
 from tasks.base import SmerlTask
+from tasks.perturbations import Walls, check_clear_of_start
 from tasks.robots import POINT, PointRobot
 from tasks.specs import BarrierGeometry, TaskSpec, grid
 
@@ -24,15 +33,101 @@ BOUND = 4.0
 CONTROL_TIMESTEP = 0.1
 SUBSTEPS = 5
 POINT_RADIUS = 0.25
+#: the least half size of a box: the barrier's half-thickness, the thickness the walls were made
+#: solid at (one physics substep moves the point by up to 0.283 m: a box thinner than that
+#: minus the point's radius can be tunnelled through, docs/tasks.md "walls are solid")
+MIN_BOX_HALF_SIZE = 0.1
+BOX_KEYS = ("center", "half_size", "angle")
+
+
+def _numbers(value, n: int, what: str) -> tuple[float, ...]:
+    """``value`` as ``n`` finite floats, else ValueError naming ``what``."""
+    try:
+        out = tuple(float(v) for v in value)
+    except (TypeError, ValueError):
+        out = ()
+    if len(out) != n or not all(math.isfinite(v) for v in out):
+        raise ValueError(f"{what} must be {n} finite numbers; got {value!r}")
+    return out
+
+
+def parse_start(start) -> tuple[float, float]:
+    """The point's start ``(x, y)``: two finite numbers inside the arena ``[-BOUND, BOUND]^2``
+    (where the slide joints let the point's centre go), else ValueError."""
+    x, y = _numbers(start, 2, "nav2d start (x, y)")
+    if max(abs(x), abs(y)) > BOUND:
+        raise ValueError(f"nav2d start ({x:g}, {y:g}) is outside the arena "
+                         f"[-{BOUND:g}, {BOUND:g}]^2")
+    return x, y
+
+
+def _box(spec, i: int) -> detour.Box:
+    what = f"nav2d box {i}"
+    if isinstance(spec, detour.Box):
+        spec = {"center": spec.center, "half_size": spec.half_size, "angle": spec.yaw}
+    if isinstance(spec, dict):
+        unknown = sorted(set(spec) - set(BOX_KEYS))
+        missing = [k for k in ("center", "half_size") if k not in spec]
+        if unknown or missing:
+            raise ValueError(f"{what}: a box is a dict with keys center (x, y), half_size "
+                             f"(hx, hy) and optional angle (radians); "
+                             + (f"unknown key(s) {', '.join(map(str, unknown))}" if unknown
+                                else f"missing {', '.join(missing)}"))
+        center = _numbers(spec["center"], 2, f"{what}: center (x, y)")
+        half = _numbers(spec["half_size"], 2, f"{what}: half_size (hx, hy)")
+        (angle,) = _numbers([spec.get("angle", 0.0)], 1, f"{what}: angle (radians)")
+    elif isinstance(spec, (str, bytes)) or not hasattr(spec, "__len__"):
+        raise ValueError(f"{what}: a box is a dict {{center, half_size, angle}} or a sequence "
+                         f"(x, y, hx, hy, angle); got {spec!r}")
+    else:
+        x, y, hx, hy, angle = _numbers(spec, 5, f"{what}: (x, y, hx, hy, angle)")
+        center, half = (x, y), (hx, hy)
+    if min(half) <= 0:
+        raise ValueError(f"{what}: half sizes must be positive; got ({half[0]:g}, {half[1]:g})")
+    if min(half) < MIN_BOX_HALF_SIZE:
+        raise ValueError(f"{what}: half sizes must be at least {MIN_BOX_HALF_SIZE:g} (the "
+                         f"barrier's half-thickness: the point can tunnel through a thinner "
+                         f"box); got ({half[0]:g}, {half[1]:g})")
+    return detour.Box(center=center, half_size=half, yaw=angle)
+
+
+def parse_boxes(boxes, start, goal) -> list[detour.Box]:
+    """The static boxes of a nav2d world, validated (ValueError naming the box and the problem).
+
+    ``boxes``: a sequence of boxes, each ``{"center": (x, y), "half_size": (hx, hy), "angle": a}``
+    (``angle`` in radians about z, default 0), a ``(x, y, hx, hy, angle)`` sequence or a
+    ``tasks.detour.Box``. Every number must be finite, the half sizes at least
+    ``MIN_BOX_HALF_SIZE``; a box may not contain the goal, nor touch the point at the start
+    (its sphere, radius ``POINT_RADIUS``, would start inside it)."""
+    if boxes is None:
+        return []
+    if isinstance(boxes, (str, bytes, dict, detour.Box)) or not hasattr(boxes, "__iter__"):
+        raise ValueError(f"nav2d boxes must be a list of boxes; got {boxes!r}")
+    out = [_box(b, i) for i, b in enumerate(boxes)]
+    goal = np.asarray(goal, np.float64)
+    for i, box in enumerate(out):
+        if float(box.distance(goal)) == 0.0:
+            raise ValueError(f"nav2d box {i} ({_describe(box)}) contains the goal "
+                             f"({goal[0]:g}, {goal[1]:g})")
+    check_clear_of_start(out, start, POINT_RADIUS,
+                         [f"nav2d box {i} ({_describe(b)})" for i, b in enumerate(out)])
+    return out
+
+
+def _describe(box: detour.Box) -> str:
+    return (f"center ({box.center[0]:g}, {box.center[1]:g}), half_size ({box.half_size[0]:g}, "
+            f"{box.half_size[1]:g}), angle {box.yaw:g}")
 
 
 class Nav2D(SmerlTask):
     task_name = "nav2d"
 
     def __init__(self, max_episode_steps: int | None = None, start=START, goal=GOAL,
-                 goal_radius: float = GOAL_RADIUS):
+                 goal_radius: float = GOAL_RADIUS, boxes=None):
         if max_episode_steps is None:
             max_episode_steps = NAV2D.episode_steps
+        start = parse_start(start)
+        box_list = parse_boxes(boxes, start, goal)
         h = CONTROL_TIMESTEP / SUBSTEPS
         arena = PlanarArena(floor_friction=SUITE_FLOOR_FRICTION["point"],
                             floor_size=(BOUND + 1, BOUND + 1, 0.1))
@@ -47,6 +142,13 @@ class Nav2D(SmerlTask):
         arena.mjcf_model.worldbody.add(
             "site", name="goal", type="cylinder", pos=(*self._goal, 0.005),
             size=(self._goal_radius, 0.005), rgba=(0.2, 0.8, 0.2, 0.5))
+        self._boxes = box_list
+        self._boxes_prop = None
+        if box_list:  # (none: the default world's model, unchanged)
+            self._boxes_prop = Walls(box_list, solimp=robot.SOLIMP, solref=robot.contact_solref,
+                                     half_height=NAV2D.barrier.half_height, name="boxes",
+                                     geom_prefix="box")
+            arena.attach(self._boxes_prop)
 
     @property
     def spec(self) -> TaskSpec:
@@ -61,8 +163,29 @@ class Nav2D(SmerlTask):
         return self._goal.copy()
 
     @property
+    def goal_radius(self) -> float:
+        return self._goal_radius
+
+    @property
     def bound(self) -> float:
         return BOUND
+
+    @property
+    def reference_line(self) -> tuple[np.ndarray, np.ndarray]:
+        """The default start-goal line, ``(START, GOAL)``: the frame the barrier and the walls
+        are defined in (tasks/perturbations.py). They stay fixed in the world when ``start`` is
+        displaced."""
+        return np.array(START, np.float64), np.array(GOAL, np.float64)
+
+    @property
+    def boxes(self) -> list[detour.Box]:
+        """The world's own static boxes (the ``boxes`` option; not a perturbation)."""
+        return list(self._boxes)
+
+    @property
+    def boxes_prop(self) -> Walls | None:
+        """The prop holding ``boxes`` (None without boxes)."""
+        return self._boxes_prop
 
     def initialize_robot(self, physics, random_state):
         del random_state

@@ -19,6 +19,10 @@ run the same hooks (tasks/environment.py).
   reaching D across the line; the exact cost of passing it is stored with its level grid.
 - ``WallPerturbation`` (nav2d): wall props across the start-goal line, three layouts (harder:
   most of their levels cannot be passed by any near-optimal policy).
+  Both are defined on the task's *default* start-goal line (``task.reference_line``), so they
+  stay fixed in the world when nav2d's ``start`` option displaces the point; a start where the
+  point would touch one of their boxes is a ValueError. nav2d's own ``boxes`` option builds its
+  boxes with the same prop (``Walls``).
 
 Windows use the task's 1-based control step index (tasks/base.py): ``is_active(step)``.
 """
@@ -476,6 +480,28 @@ WALL_LAYOUTS = ("center", "offset", "u")
 BARRIER_SIDES = ("+", "-")
 
 
+def reference_line(task) -> tuple[np.ndarray, np.ndarray]:
+    """(start, goal) of the line the barrier and the walls are placed on: the task's default
+    start-goal line (``task.reference_line``, nav2d's (0, 0) -> (3.5, 3.5)) where it has one,
+    else its start and goal. A displaced start does not move them."""
+    line = getattr(task, "reference_line", None)
+    return line if line is not None else (task.start, task.goal)
+
+
+def check_clear_of_start(boxes, start, radius: float, names) -> None:
+    """ValueError unless the point (a sphere of ``radius``) at ``start`` is clear of every box
+    (``detour.Box``; ``names``: how to call each in the message)."""
+    p = np.asarray(start, np.float64)
+    for box, name in zip(boxes, names, strict=True):
+        d = float(box.distance(p))
+        if d < radius:
+            where = f"({p[0]:g}, {p[1]:g})"
+            what = f"contains the start {where}" if d == 0.0 else (
+                f"touches the point at the start {where} (distance {d:.3g} < the point's "
+                f"radius {radius:g})")
+            raise ValueError(f"{name} {what}; move the start or the box")
+
+
 def _path_frame(start, goal):
     """(midpoint, unit path direction u, unit left normal n) of the start-goal line."""
     s = np.asarray(start, np.float64)
@@ -579,7 +605,8 @@ class Walls(composer.Entity):
     """Static boxes (``detour.Box``; contype 2: they collide with the point only,
     frictionless), ``half_height`` high."""
 
-    def _build(self, boxes, solimp, solref, half_height: float, name: str = "walls"):
+    def _build(self, boxes, solimp, solref, half_height: float, name: str = "walls",
+               geom_prefix: str = "wall"):
         self._mjcf_root = mjcf.RootElement(model=name)
         self._geoms = []
         self._geom_ids = None
@@ -587,7 +614,7 @@ class Walls(composer.Entity):
             yaw = box.yaw
             quat = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
             self._geoms.append(self._mjcf_root.worldbody.add(
-                "geom", name=f"wall{i}", type="box",
+                "geom", name=f"{geom_prefix}{i}", type="box",
                 size=(*box.half_size, half_height),
                 pos=(*box.center, half_height), quat=quat,
                 contype=2, conaffinity=2, condim=1, solimp=solimp, solref=solref,
@@ -620,7 +647,8 @@ class Walls(composer.Entity):
 
 
 class WallPerturbation(Perturbation):
-    """Walls across the task's start-goal line (``wall_segments``; ``spec.barrier`` sizes
+    """Walls across the task's default start-goal line (``wall_segments`` on
+    ``reference_line(task)``: fixed in the world, whatever the start; ``spec.barrier`` sizes
     them)."""
 
     name = "wall"
@@ -631,9 +659,12 @@ class WallPerturbation(Perturbation):
         super().__init__(task, level)
         self._layout = layout
         self._geometry = geometry = task.spec.barrier
-        self._segments = wall_segments(layout, self._level, task.start, task.goal)
+        self._segments = wall_segments(layout, self._level, *reference_line(task))
         self._boxes = [segment_box(sg, geometry) for sg in self._segments]
         robot = task.robot
+        check_clear_of_start(self._boxes, task.start, robot.radius,
+                             [f"the {layout} wall at level {self._level:g} (box {i})"
+                              for i in range(len(self._boxes))])
         self._prop = Walls(self._boxes, solimp=robot.SOLIMP, solref=robot.contact_solref,
                            half_height=geometry.half_height)
         task.arena.attach(self._prop)
@@ -669,8 +700,10 @@ class WallPerturbation(Perturbation):
 
 class BarrierPerturbation(Perturbation):
     """The one-sided nav2d barrier (``barrier_box``): level D = how far its tip reaches across
-    the start-goal line (m). The test whose levels span SMERL's ε-ball: passing it costs the
-    best policy ``reference_returns`` (exact, precomputed) in the training world."""
+    the default start-goal line (m; ``reference_line(task)``: the barrier stays fixed in the
+    world when the start is displaced). The test whose levels span SMERL's ε-ball: passing it
+    costs the best policy ``reference_returns`` (exact, precomputed from the default start) in
+    the training world."""
 
     name = "barrier"
     OPTIONS = {"side": "+"}
@@ -681,8 +714,9 @@ class BarrierPerturbation(Perturbation):
         super().__init__(task, level)
         self._side = side
         self._geometry = geometry = task.spec.barrier
-        self._box = barrier_box(self._level, side, task.start, task.goal, geometry)
+        self._box = barrier_box(self._level, side, *reference_line(task), geometry)
         robot = task.robot
+        self._check_start(self._level)
         self._prop = Walls([self._box], solimp=robot.SOLIMP, solref=robot.contact_solref,
                            half_height=geometry.half_height, name="barrier")
         task.arena.attach(self._prop)
@@ -708,10 +742,17 @@ class BarrierPerturbation(Perturbation):
         return {"train_optimum": NAV2D_OPTIMAL_RETURN, "passing_optimum": passing,
                 "source": "tasks/detour.py trajectory optimisation (1 mm clearance)"}
 
+    def _check_start(self, level: float) -> None:
+        check_clear_of_start(self._boxes_at(level), self._task.start, self._task.robot.radius,
+                             [f"the barrier at level {level:g} (side {self._side})"])
+
+    def _boxes_at(self, level: float) -> list[detour.Box]:
+        return [barrier_box(level, self._side, *reference_line(self._task), self._geometry)]
+
     def set_level(self, physics, level: float) -> None:
+        self._check_start(float(level))  # (before anything moves)
         self._level = float(level)
-        self._box = barrier_box(self._level, self._side, self._task.start, self._task.goal,
-                                self._geometry)
+        self._box = self._boxes_at(self._level)[0]
         self._prop.move(physics, 0, self._box.center)
 
     def is_active(self, step: int) -> bool:

@@ -28,6 +28,11 @@ COMMON_OPTIONS = {"backend": "fast"}
 #: paper's code; tasks/robots.py, docs/tasks.md)
 ROBOT_TASKS = tuple(name for name, s in SPECS.items() if s.robot_option)
 ROBOT_OPTIONS = {"robot": "dm"}
+#: options that shape a task's world, with their defaults (``None``: the default world). They
+#: are kept out of ``options()`` (the options a run records with its evaluations): a world of
+#: one's own is for testing committed policies, not a training or evaluation setting. nav2d:
+#: ``start`` (x, y) and ``boxes`` (tasks/navigation.py ``parse_start``, ``parse_boxes``).
+WORLD_OPTIONS = {"nav2d": {"start": None, "boxes": None}}
 
 
 def spec(name: str) -> TaskSpec:
@@ -94,6 +99,13 @@ def options(name: str, perturbation: str | None = None) -> dict:
     return opts
 
 
+def world_options(name: str) -> dict:
+    """The world-shaping keyword options ``load`` accepts for task ``name`` (besides
+    ``options(name, perturbation)``), with their defaults: nav2d's ``start`` and ``boxes``."""
+    _check_name(name)
+    return dict(WORLD_OPTIONS.get(name, {}))
+
+
 def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
          seed: int | np.random.RandomState | None = None, adversary: float | None = None,
          **options_):
@@ -112,7 +124,11 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
         (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end; ``'constant'``:
         steps 1..end of every episode, the official effective test) and ``scale``
         (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,
-        ``'u'``). ``options(name, perturbation)`` lists them.
+        ``'u'``). ``options(name, perturbation)`` lists them. nav2d's world
+        (``world_options(name)``): ``start`` ((x, y) inside the arena; default (0, 0)) and
+        ``boxes`` (static boxes, each ``{"center": (x, y), "half_size": (hx, hy), "angle": a}``
+        in radians; docs/tasks.md "Test worlds"). The barrier and the walls stay on the default
+        start-goal line whatever ``start`` is.
       adversary: ``None`` (default) or the force bound (N) of a RARL adversary hook installed
         as ``env.adversary`` (tasks/adversary.py; training environments of RARL only).
 
@@ -127,11 +143,14 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
     if perturbation is not None:
         _check_perturbation(name, perturbation)
     valid = options(name, perturbation)
+    world_valid = world_options(name)
+    world = {k: options_.pop(k) for k in list(options_) if k in world_valid}
+    world = {k: v for k, v in world.items() if v is not None}
     unknown = sorted(set(options_) - set(valid))
     if unknown:
         raise ValueError(
             f"unknown option(s) {', '.join(unknown)} for task {name!r} with perturbation "
-            f"{perturbation!r}; valid options: {', '.join(sorted(valid))}")
+            f"{perturbation!r}; valid options: {', '.join(sorted({*valid, *world_valid}))}")
     opts = {**valid, **options_}
     backend = opts.pop("backend")
     if backend not in BACKENDS:
@@ -145,7 +164,8 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
                 f"{', '.join(SPECS[name].perturbations)}")
     else:
         level = perturbations.check_level(SPECS[name], perturbation, level, robot)
-    task = SPECS[name].build(robot)
+    # (a world option: the task class built with it; none: the default build, unchanged)
+    task = SPECS[name].task_class(**world) if world else SPECS[name].build(robot)
     hook = None
     if perturbation is not None:
         hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)
