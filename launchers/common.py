@@ -309,4 +309,21 @@ def main_with_errors(main: Callable[..., None], *, config_overrides: bool = Fals
                   "directory's files are never half-written)", file=sys.stderr)
             sys.exit(1)
 
-    app.run(wrapped, argv=argv)
+    app.run(wrapped, argv=argv, flags_parser=parse_flags)
+
+
+def parse_flags(argv: list[str]) -> list[str]:
+    """absl's flag parsing, with every parsing error (an unknown or misspelled flag, a value
+    of the wrong kind or out of an enum, a missing required flag, a failed validator) ending
+    in one ``error: ...`` line and exit code 2, like every other wrong command (absl's own
+    parser prints two lines and exits 1)."""
+    from absl import flags
+
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        message = " ".join(str(e).split())  # (absl's messages may span lines)
+        name = os.path.splitext(os.path.basename(argv[0]))[0] if argv else "launcher"
+        print(f"error: {message} (python -m launchers.{name} --helpshort lists the flags)",
+              file=sys.stderr)
+        sys.exit(2)

@@ -36,7 +36,8 @@ from absl import flags
 
 import tasks
 from launchers import common, configs, runs
-from smerl_dmc import evaluation
+from launchers.progress import LevelLines, format_eta
+from smerl_dmc import evaluation, files, metrics
 
 FLAGS = flags.FLAGS
 
@@ -90,6 +91,40 @@ def check_counts(n_select, n_report, workers) -> None:
                                    + (" (0 = every core)" if name == "workers" else ""))
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity; ``os.cpu_count()`` without one)."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def resolve_workers(workers: int, levels: int) -> int:
+    """The evaluation's worker processes: ``workers`` (0 = every core), at most the cores this
+    process may use and at most the levels (one worker evaluates one level at a time; each
+    holds its own policy and environments, hundreds of MB for a locomotion run, and more
+    workers than cores only share them, slower). A request above that is capped, saying so in
+    one line."""
+    cores = usable_cores()
+    resolved = max(1, min(workers or cores, cores, levels))
+    if workers and resolved < workers:
+        limits = [f"{cores} core{'s' if cores != 1 else ''} here"] if workers > cores else []
+        if workers > levels:
+            limits.append(f"{levels} level{'s' if levels != 1 else ''} to evaluate")
+        print(f"note: {workers} evaluation workers capped at {resolved} ({' and '.join(limits)})",
+              file=sys.stderr, flush=True)
+    return resolved
+
+
+def check_output_dir(directory: str) -> None:
+    """Refuses, before any episode runs, an output directory that cannot be written: one under
+    a file (UserError, exit 2), or a read-only or unwritable one (OSError naming it, exit 1)."""
+    try:
+        files.check_output_dir(directory)
+    except files.NotADirectory as e:
+        raise common.UserError(f"cannot write the evaluation: {e}") from None
+
+
 def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, workers=None,
              force: bool = False, progress: bool = True, selection: str | None = None,
              budget: int | None = None) -> dict:
@@ -118,14 +153,17 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
         if not isinstance(out, dict):
             raise common.UserError(f"{path} is not an evaluation (a JSON object); evaluate "
                                    "again with --force (it replaces the file)")
+        if progress:
+            print(f"{path} exists: kept (--force evaluates again)", file=sys.stderr)
         return out
+    check_output_dir(os.path.dirname(path))  # before the work, not after it
     n_select = int(config.eval.n_select if n_select is None else n_select)
     n_report = int(config.eval.n_report if n_report is None else n_report)
     workers = int(config.eval.workers if workers is None else workers)
     check_counts(n_select, n_report, workers)
-    workers = workers or os.cpu_count() or 1
     robot = config.env.get("robot", "dm")  # the run's robot (tasks.load option)
     levels = [float(x) for x in tasks.levels(config.task, perturbation, robot)]
+    workers = resolve_workers(workers, len(levels))
     options = {**tasks.options(config.task, perturbation), **cond_options}
     options.pop("backend")  # the run's config.env decides the backend (and the robot)
     options.pop("robot", None)
@@ -137,19 +175,24 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     if selection is not None:
         label += f" ({selection}, budget {budget})"
     t0 = time.perf_counter()
-
-    def report(done, total, result):
-        if progress:
-            print(f"[eval {label}] level {result['level']:g} ({done}/{total}): "
-                  f"selected z={result['selected_latent']} "
-                  f"return {result['reported_return']:.2f}  "
-                  f"({time.perf_counter() - t0:.0f}s)", file=sys.stderr, flush=True)
+    if progress:  # the first line, before the workers take their time to start
+        episodes = (f"{budget} selection episodes in all" if selection is not None
+                    else f"{n_select} selection episode{'s' if n_select != 1 else ''} per latent")
+        print(f"[eval {label}] {len(levels)} levels x {int(agent.num_latents)} latents "
+              f"({episodes}, then {n_report} reported); starting {workers} worker "
+              f"process{'es' if workers != 1 else ''} (each loads the policy and builds its "
+              "environments first)", file=sys.stderr, flush=True)
+    report = LevelLines(label, levels, workers) if progress else None
 
     out = evaluation.evaluate_perturbation(
         make_env, levels, make_policy=make_policy, n_select=n_select, n_report=n_report,
         seed=int(config.eval.seed), workers=workers, progress=report,
         **({} if selection is None else {"selection": selection, "budget": budget}))
     # Every latent on the unperturbed task: sub-optimality of the selected latents (Figure 8).
+    if progress:
+        print(f"[eval {label}] every latent on the unperturbed task ({n_select} episode"
+              f"{'s' if n_select != 1 else ''} each, for the sub-optimality figure)",
+              file=sys.stderr, flush=True)
     base = evaluation.evaluate_level(runs.eval_env_factory(config, None), agent, 0.0,
                                      evaluation.UNPERTURBED_LEVEL,
                                      n_select=n_select, n_report=1, seed=int(config.eval.seed))
@@ -164,10 +207,30 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     if selection is not None:
         os.makedirs(os.path.dirname(path), exist_ok=True)
     common.atomic_write_json(path, out)
+    events = _write_tensorboard(workdir, path, out)
     if progress:
-        print(f"[eval {label}] wrote {path} ({out['env_steps']} env steps, "
-              f"{out['env_steps_per_second']:.0f} steps/s)", file=sys.stderr)
+        returns = out["reported_return"]
+        print(f"[eval {label}] wrote {path}: level-mean reported return "
+              f"{sum(returns) / len(returns):.2f} over {len(returns)} levels "
+              f"({out['env_steps']} env steps, {out['env_steps_per_second']:.0f} steps/s, "
+              f"{format_eta(time.perf_counter() - t0)})"
+              + (f"; TensorBoard: {events}" if events else ""), file=sys.stderr, flush=True)
     return out
+
+
+def _write_tensorboard(workdir: str, path: str, out: dict) -> str | None:
+    """The evaluation's TensorBoard events in the run's ``DIR/tb`` (``eval/<condition>/...``,
+    ``smerl_dmc.metrics.write_eval_events``); the directory, or None when tensorboard is not
+    installed or the events cannot be written (a warning: the eval JSON is what counts)."""
+    name = os.path.splitext(os.path.relpath(path, os.path.join(workdir, "eval")))[0]
+    try:
+        env_steps = int(runs.read_final(workdir).get("env_steps") or 0)
+        return metrics.write_eval_events(os.path.join(workdir, "tb"), name, out,
+                                         env_steps=env_steps)
+    except (OSError, ValueError, TypeError, common.UserError) as e:
+        print(f"warning: the TensorBoard events of {path} were not written ({e})",
+              file=sys.stderr)
+        return None
 
 
 def define_flags() -> None:

@@ -39,6 +39,14 @@ POPULATION_FORMAT = "smerl_dmc.population/1"
 
 
 def read_members(path: str) -> list[dict]:
+    """The member list in ``path``; a missing file, a directory or a file that is not a
+    member list is a UserError (exit 2) naming it."""
+    if not os.path.exists(path):
+        raise common.UserError(f"--members {path} does not exist; it lists the member runs "
+                               "(launchers.sweep --trainer=population writes it)")
+    if os.path.isdir(path):
+        raise common.UserError(f"--members {path} is a directory, not a JSON file listing the "
+                               "member runs")
     data = common.read_json(path, "the population's member list",
                             "write it with launchers.sweep --trainer=population")
     if isinstance(data, dict) and data.get("format") == POPULATION_FORMAT:

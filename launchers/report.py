@@ -30,7 +30,7 @@ from absl import flags
 
 import tasks
 from launchers import common, configs, methods
-from smerl_dmc import report
+from smerl_dmc import files, report
 
 FLAGS = flags.FLAGS
 
@@ -98,13 +98,32 @@ def check_run_files(workdir: str) -> None:
             raise common.UserError(f"{path} is not an evaluation (a JSON object); {advice}")
 
 
+def output_lock(out: str):
+    """One report at a time per output directory: ``OUT/.report.lock`` (``locks.DirLock``);
+    a second report into the same ``--out`` is refused while the first runs (their files would
+    mix), and a lock left by a report that did not release it is taken over with a note."""
+    from launchers import locks
+
+    return locks.DirLock(
+        out, ".report.lock", holder="launchers.report", what="its output directory",
+        busy=lambda pid: (f"--out {out} is in use by another launchers.report (pid {pid}): two "
+                          "reports into one directory would mix their files; wait for it to "
+                          "end, or choose another --out"))
+
+
 def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
     """Loads the runs and writes the report; ``conditions`` (names) restricts it to those
-    evaluation conditions, each of which some run must hold."""
+    evaluation conditions, each of which some run must hold. ``out`` is checked writable
+    before anything is loaded, and locked (``output_lock``) while the report is written;
+    ``report.md`` is written last, atomically (every file is: an OSError names it)."""
     if reps < 1:
         raise common.UserError(f"--bootstrap_reps={reps} is out of range (at least 1)")
     if os.path.exists(out) and not os.path.isdir(out):
         raise common.UserError(f"--out {out} exists and is not a directory")
+    try:  # before the work: a read-only --out fails now, not after the statistics
+        files.check_output_dir(out)
+    except files.NotADirectory as e:
+        raise common.UserError(f"--out: {e}") from None
     records = []
     for d in run_dirs:
         common.read_run_config(d)  # refuses foreign directories with one clear line
@@ -122,10 +141,11 @@ def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
     if not any(r["evals"] for r in records):
         raise common.UserError("none of the runs has been evaluated (no eval/*.json); "
                                "run launchers.evaluate first")
-    try:
-        written = report.make_report(records, out, reps=reps)
-    except ValueError as e:  # runs that cannot be aggregated together (same run twice, grids)
-        raise common.UserError(str(e)) from None
+    with output_lock(out):
+        try:
+            written = report.make_report(records, out, reps=reps)
+        except ValueError as e:  # runs that cannot be aggregated (same run twice, grids)
+            raise common.UserError(str(e)) from None
     print(f"report: {len(written['png'])} figures, {len(written['md'])} tables in {out}",
           file=sys.stderr)
     return written

@@ -42,7 +42,7 @@ import time
 from absl import flags
 
 import tasks
-from launchers import backends, common, configs, grid, runs, sweep
+from launchers import backends, common, configs, grid, progress, runs, sweep
 
 FLAGS = flags.FLAGS
 
@@ -140,11 +140,13 @@ def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | No
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
               seeds=None, parallel: int | None = None, config_overrides: dict | None = None,
-              backend=None, population_size: int | None = None) -> dict:
+              backend=None, population_size: int | None = None,
+              progress_every: float | None = progress.DEFAULT_EVERY) -> dict:
     """The protocol (module docstring) on ``backend`` (default: the local pool, ``parallel``
     runs at a time), through the same grid runner as launchers.sweep; ``population_size``:
     stage 2 trains compatible runs as populations (launchers.population) of at most that
-    many members."""
+    many members. ``progress_every``: seconds between the progress reports of the running
+    runs (sweep.run_grid)."""
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -161,15 +163,76 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     grid.check_existing(first + grid_runs(root, task, [x for x in pairs if x != ("sac", 0)],
                                           overrides))
     backend = backend or backends.LocalBackend(parallel)
+    print(f"reproduce {task} ({preset} preset): {len(p['methods'])} methods "
+          f"({', '.join(p['methods'])}) x {len(p['seeds'])} seeds "
+          f"({', '.join(map(str, p['seeds']))}) in {root} on {backend.describe()}; conditions "
+          f"{', '.join(p['conditions'])}. Stages: SAC seed 0 and R_SAC, training, evaluation, "
+          "recordings, report", file=sys.stderr, flush=True)
     with sweep.holding(root):
         return sweep.run_interruptible(
             lambda: _stages(task, preset, root, p, overrides, user_overrides, first, pairs,
                             population_size,
-                            backend), root)
+                            backend, progress_every), root)
+
+
+def _cell(level_mean: dict | None) -> str:
+    """A level-mean with its 95% interval over seeds where it has one: ``-25.7 [-30.1, -20.2]``."""
+    if not level_mean or level_mean.get("mean") is None:
+        return "-"
+    text = f"{level_mean['mean']:.1f}"
+    ci = level_mean.get("ci95")
+    if ci and None not in ci:
+        text += f" [{ci[0]:.1f}, {ci[1]:.1f}]"
+    return text
+
+
+def _gate_cell(group: dict) -> str:
+    """The group's gate health: the mean share of its runs' training episodes at or above the
+    threshold over the last 20% of env steps, and the seeds whose gate never opened."""
+    health = [h for h in group.get("gate") or [] if h]
+    if not health:
+        return "-"
+    shares = [h["over_last"] for h in health if h.get("over_last") is not None]
+    text = f"{100 * sum(shares) / len(shares):.0f}%" if shares else "?"
+    never = group.get("gate_never_opened") or []
+    if never:
+        text += f", never opened: seed {', '.join(map(str, never))}"
+    return text
+
+
+def results_table(report_dir: str, task: str, conditions) -> str:
+    """The table a reproduce ends with, from the report's ``aggregate_<task>_<condition>.json``:
+    per method (a report group), its seeds and its level-mean reported return on each
+    condition (mean over seeds, with the 95% interval over seeds where there are enough), and
+    its gate health; "" when the report holds no condition."""
+    groups: dict[str, dict] = {}
+    found = []
+    for c in conditions:
+        path = os.path.join(report_dir, f"aggregate_{task}_{c}.json")
+        data = sweep.read_json(path)
+        if not data.get("groups"):
+            continue
+        found.append(c)
+        for g in data["groups"]:
+            entry = groups.setdefault(g["id"], {"label": g.get("label", g["id"]),
+                                                "seeds": g.get("seeds") or [], "cells": {},
+                                                "gate": _gate_cell(g)})
+            entry["cells"][c] = _cell(g.get("level_mean"))
+    if not found:
+        return ""
+    header = ["method", "seeds", *found, "gate open (last 20%)"]
+    rows = [[g["label"], ",".join(map(str, g["seeds"])),
+             *[g["cells"].get(c, "-") for c in found], g["gate"]] for g in groups.values()]
+    widths = [max(len(r[i]) for r in [header, *rows]) for i in range(len(header))]
+    fmt = lambda r: "  ".join(  # noqa: E731
+        f"{v:<{w}}" if i in (0, 1, len(r) - 1) else f"{v:>{w}}"
+        for i, (v, w) in enumerate(zip(r, widths, strict=True))).rstrip()
+    return "\n".join(["level-mean reported return per condition (mean over seeds [95% interval "
+                      "over seeds]; higher is better):", fmt(header), *map(fmt, rows)])
 
 
 def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, population_size,
-            backend) -> dict:
+            backend, progress_every=progress.DEFAULT_EVERY) -> dict:
     t0 = time.perf_counter()
     stage = lambda s: print(f"\n== {s} ({time.perf_counter() - t0:.0f}s)", file=sys.stderr,
                             flush=True)
@@ -178,7 +241,8 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, popu
 
     # 1. SAC seed 0 -> R_SAC
     stage("1/5 train SAC seed 0 and measure R_SAC")
-    done = sweep.run_grid(first, root, backend, header=header, on_phase=lambda *a: None)
+    done = sweep.run_grid(first, root, backend, header=header, on_phase=lambda *a: None,
+                          progress_every=progress_every)
     if sweep.failed(done["runs"]):
         raise common.UserError(f"SAC training failed; see {first[0].log()}")
     sac_dir = first[0].workdir
@@ -205,7 +269,7 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, popu
     result = sweep.run_grid(run_list, root, backend, header={**header, "r_sac": {task: r_sac}},
                             on_phase=lambda phase, text: (stage(titles[phase]),
                                                           print(f"  {text}", file=sys.stderr)),
-                            population_size=population_size)
+                            population_size=population_size, progress_every=progress_every)
     failed = sweep.failed(result["runs"])
     run_dirs = [run.workdir for run in run_list if runs.is_finished(run.workdir)]
 
@@ -235,14 +299,23 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, popu
                "figures": written["png"], "recordings": recordings,
                "seconds": time.perf_counter() - t0}
     common.atomic_write_json(os.path.join(root, "reproduce.json"), summary)
-    with open(os.path.join(out, "report.md")) as f:
-        print("\n" + f.read())
-    print(f"R_SAC = {r_sac:.3f}  ({len(run_dirs)} runs, {time.perf_counter() - t0:.0f}s)")
+    # The end summary: what the user came for, and where the rest is (not report.md itself).
+    seconds = time.perf_counter() - t0
+    print(f"\n{task} ({preset} preset): {len(run_dirs)} runs, seeds "
+          f"{', '.join(map(str, p['seeds']))}; R_SAC = {r_sac:.3f} (SMERL threshold "
+          f"{record_['threshold']:.3f}); {progress.format_eta(seconds)}")
+    table = results_table(out, task, conditions)
+    if table:
+        print("\n" + table)
     if failed:
-        print("FAILED runs: " + ", ".join(f"{r['name']} (log {r['log']})" for r in failed))
-    print(f"figures and tables: {out}/")
-    for path in recordings:
-        print(f"recording: rerun {path}")
+        print("\nFAILED runs: " + ", ".join(f"{r['name']} (log {r['log']})" for r in failed))
+    figures = sorted({os.path.basename(f).split("_")[0] + "_*" for f in written["png"]})
+    print(f"\nreport:      {os.path.join(out, 'report.md')} (every table: per level, per "
+          "latent, statistics)")
+    print(f"figures:     {out}/ ({len(written['png'])} .png: {', '.join(figures)})")
+    for i, path in enumerate(recordings):
+        print(f"{'recordings:' if i == 0 else '':<12} rerun {path}")
+    print(f"TensorBoard: tensorboard --logdir {root}")
     return summary
 
 
@@ -254,6 +327,9 @@ def define_flags() -> None:
     flags.DEFINE_list("methods", None, "methods (default: the preset's)")
     flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
     backends.define_flags(flags, "concurrent runs (default: every core); local Ray: its CPUs")
+    flags.DEFINE_float("progress_every", progress.DEFAULT_EVERY,
+                       "seconds between progress reports of the running runs (0: only at the end "
+                       "of each stage)")
 
 
 def main(argv, overrides: dict[str, str]):
@@ -267,7 +343,8 @@ def main(argv, overrides: dict[str, str]):
         summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root,
                             methods=FLAGS.methods, seeds=FLAGS.seeds, parallel=FLAGS.parallel,
                             config_overrides=overrides, backend=backend,
-                            population_size=backends.population_size(FLAGS))
+                            population_size=backends.population_size(FLAGS),
+                            progress_every=FLAGS.progress_every)
     finally:
         if backend is not None:
             backend.close()

@@ -17,8 +17,6 @@ from __future__ import annotations
 import functools
 import json
 import os
-import socket
-import sys
 import uuid
 from collections.abc import Mapping
 
@@ -27,7 +25,7 @@ import numpy as np
 
 import agents
 import tasks
-from launchers import common, configs
+from launchers import common, configs, locks
 from smerl_dmc import checkpoint, cpu, memory
 
 RUN_FORMAT = "smerl_dmc.run/1"
@@ -259,53 +257,26 @@ def bf16_warning(config) -> str | None:
             " --config.agent.bf16=false trains in fp32")
 
 
-class RunLock:
+class RunLock(locks.DirLock):
     """The one writer of a run directory: an exclusive ``flock`` on ``DIR/.lock``, held for the
-    run's life (``with RunLock(workdir): ...``).
+    run's life (``with RunLock(workdir): ...``; ``launchers.locks.DirLock``).
 
     The kernel releases it on any exit of the holder, SIGKILL and crashes included, so a lock is
     never stuck. The file records the holder's pid while it runs and is emptied on a clean
     release: a free lock whose file still names a pid was left by a process that was killed or
-    crashed; it is taken over with a note. A lock held by a live process refuses the second
-    writer in one line, naming that pid."""
+    crashed (or was copied with the directory); it is taken over with a note saying which
+    (``locks.takeover_note``). A lock held by a live process refuses the second writer in one
+    line, naming that pid."""
 
     NAME = ".lock"
 
     def __init__(self, workdir: str):
         self.workdir = workdir
-        self.path = os.path.join(workdir, self.NAME)
-        self._fd: int | None = None
-
-    def __enter__(self) -> RunLock:
-        import fcntl
-
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o666)
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            holder = os.pread(fd, 512, 0).decode(errors="replace").split()
-            os.close(fd)
-            pid = holder[0] if holder else "?"
-            raise common.UserError(
-                f"{self.workdir} is in use by another training process (pid {pid}): one run "
-                "directory has one writer; wait for it to end, or stop it and --resume") from None
-        previous = os.pread(fd, 512, 0).decode(errors="replace").split()
-        if previous:
-            print(f"note: {self.workdir}: the previous training process (pid {previous[0]}) "
-                  "ended without releasing the run (killed or crashed); taking it over",
-                  file=sys.stderr)
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()} {socket.gethostname()}\n".encode(), 0)
-        self._fd = fd
-        return self
-
-    def __exit__(self, *exc) -> None:
-        if self._fd is not None:
-            try:
-                os.ftruncate(self._fd, 0)  # a clean release: nothing left to take over
-            finally:
-                os.close(self._fd)  # releases the flock
-                self._fd = None
+        super().__init__(
+            workdir, self.NAME, holder="training process", what="the run",
+            busy=lambda pid: (f"{workdir} is in use by another training process (pid {pid}): "
+                              "one run directory has one writer; wait for it to end, or stop "
+                              "it and --resume"))
 
 
 R_SAC_DEFINITION = ("mean return of the final SAC seed-0 policy in fresh stochastic episodes on "
@@ -485,6 +456,11 @@ def load_policy(workdir: str):
     config = load_run_config(workdir)
     path = policy_checkpoint(workdir)
     if not os.path.exists(path):
+        if is_finished(workdir) and os.path.exists(latest_checkpoint(workdir)):
+            raise common.UserError(
+                f"{workdir} has no trained policy ({path}) although it finished training; "
+                f"launchers.train --workdir={workdir} --resume rebuilds it from "
+                f"{latest_checkpoint(workdir)}")
         raise common.UserError(f"{workdir} has no trained policy ({path}); train it first")
     env = make_env(config, seed=0)
     agent = make_agent(config, env, policy_only=True)

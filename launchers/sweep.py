@@ -10,9 +10,11 @@ evaluation condition when ``--evaluate`` asks) in its own workdir
 (launchers/backends.py): ``local`` (default: at most ``--parallel`` (= every core) concurrent
 runs, one torch thread each) or ``ray``. The sweep is resumable: run the same command again and
 finished runs are skipped, killed runs resume from their checkpoints (``train --resume``), missing
-evaluations are done. A failing run is reported and does not stop the others. At the end: a
-summary table on stdout and ``ROOT/sweep.json`` (machine-readable); exit code 1 when a run
-failed, 2 on bad input (nothing written).
+evaluations are done. A failing run is reported and does not stop the others. While it runs,
+one progress line per running run and one per phase on stderr every ``--progress_every``
+seconds (launchers/progress.py). At the end: a summary table on stdout (and each run's
+level-mean per evaluated condition) and ``ROOT/sweep.json`` (machine-readable); exit code 1
+when a run failed, 2 on bad input (nothing written).
 
 ``run_grid`` is the one way a grid of runs is run: ``launchers.reproduce`` runs the paper's
 protocol through it too. ``--config.KEY=VALUE`` fixes a key for every run (not part of the run
@@ -32,7 +34,7 @@ import signal
 import sys
 import time
 
-from launchers import backends, common, configs, grid, pool, runs
+from launchers import backends, common, configs, grid, pool, progress, runs
 
 SWEEP_FORMAT = "smerl_dmc.sweep/1"
 
@@ -129,6 +131,36 @@ def summary_table(records: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def level_mean(path: str) -> float | None:
+    """The level-mean of the reported returns in an ``eval/<condition>.json`` (a run's score on
+    the condition, docs/protocol.md "Aggregation"); None when the file is missing or holds none."""
+    values = read_json(path).get("reported_return")
+    try:
+        values = [float(v) for v in values if v is not None]
+    except (TypeError, ValueError):
+        return None
+    return sum(values) / len(values) if values else None
+
+
+def eval_table(records: list[dict]) -> str:
+    """Per run and evaluation condition, its level-mean reported return ("" when no run was
+    evaluated): the number the report aggregates over seeds."""
+    conditions = list(dict.fromkeys(c for r in records for c in r.get("eval_files", {})))
+    rows = [(r["name"], [level_mean(r["eval_files"][c]) if c in r["eval_files"] else None
+                         for c in conditions]) for r in records]
+    if not any(v is not None for _, values in rows for v in values):
+        return ""
+    width = max([len("run")] + [len(name) for name, _ in rows])
+    cols = [max(len(c), 9) for c in conditions]
+    lines = ["level-mean reported return per condition (higher is better):",
+             f"{'run':<{width}}  " + "  ".join(f"{c:>{w}}" for c, w in zip(conditions, cols,
+                                                                             strict=True))]
+    for name, values in rows:
+        lines.append(f"{name:<{width}}  " + "  ".join(f"{_num(v):>{w}}" for v, w in
+                                                      zip(values, cols, strict=True)))
+    return "\n".join(lines)
+
+
 def failed(records: list[dict]) -> list[dict]:
     """The runs whose training or one of whose evaluations failed."""
     return [r for r in records if r["status"] == "FAILED" or "FAILED" in r["eval"].values()]
@@ -136,21 +168,18 @@ def failed(records: list[dict]) -> list[dict]:
 
 @contextlib.contextmanager
 def holding(root: str):
-    """One sweep or reproduce at a time per root: ``ROOT/.sweep.lock`` (an exclusive flock,
-    released by the kernel when the process ends, however it ends)."""
-    import fcntl
+    """One sweep or reproduce at a time per root: ``ROOT/.sweep.lock`` (``locks.DirLock``: an
+    exclusive flock, released by the kernel when the process ends, however it ends; the file
+    names the holder's pid while it runs, and a lock left by one that did not release it is
+    taken over with a note saying whether that pid is not running or still running)."""
+    from launchers import locks
 
-    os.makedirs(root, exist_ok=True)
-    f = open(os.path.join(root, ".sweep.lock"), "a+")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        raise common.UserError(f"another sweep or reproduce is running on {root}") from None
-    try:
+    lock = locks.DirLock(
+        root, ".sweep.lock", holder="sweep or reproduce", what="its lock",
+        busy=lambda pid: (f"another sweep or reproduce is running on {root} (pid {pid}); "
+                          "wait for it to end, or stop it and run this command again"))
+    with lock:
         yield
-    finally:
-        f.close()
 
 
 def _say(phase: str, text: str) -> None:
@@ -193,7 +222,8 @@ def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | N
 
 
 def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | None = None,
-             on_phase=_say, population_size: int | None = None) -> dict:
+             on_phase=_say, population_size: int | None = None,
+             progress_every: float | None = progress.DEFAULT_EVERY) -> dict:
     """Trains (then evaluates) every run on ``backend``; returns sweep.json's content.
 
     Finished runs are skipped, the others (re)started with ``train --resume``; evaluations of
@@ -201,7 +231,10 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
     ``ROOT/sweep.json`` is written at the start, between the phases and at the end;
     ``on_phase(phase, text)`` announces each phase (``train``, ``evaluate``). The caller holds
     the root (``holding``). ``population_size``: train compatible runs as populations of at
-    most that many members (``launchers.population``) instead of one process per run."""
+    most that many members (``launchers.population``) instead of one process per run.
+    ``progress_every``: seconds between the progress reports of the running commands
+    (``launchers.progress.GridMonitor``: one line per run, read from its metrics.csv or its
+    evaluation's log, and one for the phase; None: only at the end of each phase)."""
     os.makedirs(os.path.join(root, "logs"), exist_ok=True)
     t0 = time.perf_counter()
     header = {"format": SWEEP_FORMAT, "root": os.path.abspath(root), "backend": backend.name,
@@ -229,7 +262,8 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
                  f"already finished, {len(to_train)} to train{processes} on "
                  f"{backend.describe()}")
         if jobs:
-            backend.run(jobs)
+            with progress.GridMonitor("train", to_train, progress_every):
+                backend.run(jobs)
         by_name = {run.name: run for run in run_list}
         for job in jobs:
             for name in members[job.name]:
@@ -255,7 +289,10 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
         if any(run.evaluate for run in run_list):
             _write_sweep_json(root, {**header, "state": "evaluating"}, run_list, states)
             on_phase("evaluate", f"evaluating: {len(eval_jobs)} (run, condition) pairs")
-            backend.run([j for _, _, j in eval_jobs])
+            with progress.GridMonitor("evaluate", [(run, p, job.log)
+                                                   for run, p, job in eval_jobs],
+                                      progress_every):
+                backend.run([j for _, _, j in eval_jobs])
             for run, p, job in eval_jobs:
                 ok = job.returncode == 0 and os.path.exists(run.eval_file(p))
                 states[run.name]["eval"][p] = "done" if ok else "FAILED"
@@ -310,6 +347,9 @@ def define_flags():
                       "condition of the task)")
     backends.define_flags(flags, "local: concurrent runs (default every core); local Ray: its "
                           "CPUs")
+    flags.DEFINE_float("progress_every", progress.DEFAULT_EVERY,
+                       "seconds between progress reports of the running runs (0: only at the end "
+                       "of each phase)")
     flags.DEFINE_bool("dry_run", False, "print the runs and their commands; run nothing")
     return flags.FLAGS
 
@@ -400,15 +440,24 @@ def main(argv, overrides: dict[str, str]):
         with holding(root):
             size = backends.population_size(FLAGS)
             result = run_interruptible(
-                lambda: run_grid(run_list, root, backend, header=header, population_size=size),
+                lambda: run_grid(run_list, root, backend, header=header, population_size=size,
+                                 progress_every=FLAGS.progress_every),
                 FLAGS.root)
     finally:
         backend.close()
     print(summary_table(result["runs"]))
+    evals = eval_table(result["runs"])
+    if evals:
+        print("\n" + evals)
     bad = failed(result["runs"])
     print(f"\n{len(result['runs'])} runs: " + ", ".join(f"{n} {s}" for s, n in
                                                        sorted(result["counts"].items()))
           + f"; sweep.json: {os.path.join(root, 'sweep.json')}")
+    if evals:
+        print("tables and figures: python -m launchers.report "
+              f"--runs={shlex.quote(os.path.join(root, '*'))} "
+              f"--out={shlex.quote(os.path.join(root, 'report'))}")
+    print(f"TensorBoard: tensorboard --logdir {shlex.quote(root)}")
     if bad:
         print("FAILED: " + ", ".join(r["name"] for r in bad))
         sys.exit(1)

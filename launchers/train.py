@@ -17,8 +17,10 @@ from __future__ import annotations
 
 import collections
 import csv
+import io
 import math
 import os
+import signal
 import sys
 import time
 
@@ -30,73 +32,84 @@ from agents import config as agents_config
 from launchers import common, configs, runs
 from smerl_dmc import checkpoint, evaluation, files, memory
 from smerl_dmc.loop import EnvironmentLoop, NonFiniteError
-from smerl_dmc.metrics import CsvLogger
+from smerl_dmc.metrics import CsvLogger, TensorboardLog
 
 TRAIN_STATE = "launchers.train/1"
 FLAGS = flags.FLAGS
 
 
+def read_metrics_rows(path: str) -> tuple[list[str], list[tuple[int, list[str], float]]]:
+    """``(header, [(line number, row, env_steps), ...])`` of ``metrics.csv`` (``[], []`` for a
+    missing or empty file). A line that is not a metrics row (another number of fields than the
+    header's, an env_steps that is not a number) raises UserError naming the file and the line;
+    blank lines are skipped, and a last line cut short by an interrupted write (no newline at
+    its end) is left out: it was written after the run's last checkpoint."""
+    if not os.path.exists(path):
+        return [], []
+    with open(path, newline="") as f:
+        text = f.read()
+    if not text:
+        return [], []
+    advice = ("repair or delete that line and --resume again (each checkpoint records how many "
+              "rows it was written after, so a wrong repair is refused), or train in a new "
+              "workdir")
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, [])
+    if "env_steps" not in header:
+        raise common.UserError(f"{path}, line 1 is not the metrics header (it names no "
+                               f"env_steps column: {text.splitlines()[0][:80]!r}); {advice}")
+    col = header.index("env_steps")
+    rows = []
+    partial = not text.endswith(("\n", "\r"))
+    last_line = len(text.splitlines())
+    for r in reader:
+        line = reader.line_num
+        if partial and line == last_line:
+            break  # cut short by an interrupted write
+        if not r:
+            continue
+        why = None
+        if len(r) != len(header):
+            why = (f"{len(r)} field{'s' if len(r) != 1 else ''}, the header has "
+                   f"{len(header)}")
+        else:
+            try:
+                steps = float(r[col])
+            except ValueError:
+                steps = float("nan")
+            if not math.isfinite(steps):
+                why = f"env_steps is {r[col]!r}, not a step count"
+        if why is not None:
+            shown = ",".join(r)
+            shown = shown if len(shown) <= 80 else shown[:77] + "..."
+            raise common.UserError(f"{path}, line {line} is not a metrics row ({why}: "
+                                   f"{shown!r}); {advice}")
+        rows.append((line, r, steps))
+    return header, rows
+
+
 def _metric_rows(path: str, env_steps: int) -> int:
     """Rows of ``metrics.csv`` at or before ``env_steps`` (0 for a missing or empty file)."""
-    if not os.path.exists(path):
-        return 0
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows or "env_steps" not in rows[0]:
-        return 0
-    col = rows[0].index("env_steps")
-    count = 0
-    for r in rows[1:]:
-        try:
-            count += int(float(r[col])) <= env_steps
-        except (ValueError, IndexError):
-            continue
-    return count
+    _, rows = read_metrics_rows(path)
+    return sum(int(steps) <= env_steps for _, _, steps in rows)
 
 
 def _truncate_metrics(path: str, env_steps: int) -> int:
     """Drops rows written after the checkpoint a resumed run restarts from; returns the rows
     kept."""
-    if not os.path.exists(path):
+    header, rows = read_metrics_rows(path)
+    if not header:
         return 0
-    with open(path, newline="") as f:
-        rows = list(csv.reader(f))
-    if not rows:
-        return 0
-    header, body = rows[0], rows[1:]
-    col = header.index("env_steps")
-    kept = [r for r in body if int(float(r[col])) <= env_steps]
-    text_rows = [header] + kept
-    import io
-
+    kept = [r for _, r, steps in rows if int(steps) <= env_steps]
     buf = io.StringIO()
-    csv.writer(buf).writerows(text_rows)
+    csv.writer(buf).writerows([header] + kept)
     common.atomic_write_text(path, buf.getvalue())
     return len(kept)
 
 
-class _Tensorboard:
-    def __init__(self, logdir: str, purge_step: int | None):
-        try:
-            from torch.utils.tensorboard import SummaryWriter
-        except ImportError:
-            self.writer = None
-            return
-        self.writer = SummaryWriter(logdir, purge_step=purge_step)
-
-    def episode(self, row: dict) -> None:
-        if self.writer is None:
-            return
-        step = int(row["env_steps"])
-        for key, value in row.items():
-            if isinstance(value, (int, float, bool)) and key not in ("env_steps", "episode"):
-                v = float(value)
-                if not math.isnan(v):
-                    self.writer.add_scalar(f"train/{key}", v, step)
-
-    def close(self) -> None:
-        if self.writer is not None:
-            self.writer.close()
+# The run's TensorBoard events (DIR/tb: every number of each episode row, per-latent returns,
+# the gate's recent share): smerl_dmc.metrics.TensorboardLog.
+_Tensorboard = TensorboardLog
 
 
 def _format_eta(seconds: float) -> str:
@@ -255,6 +268,7 @@ def _check_resume(workdir: str, state: dict, config, metrics_path: str) -> str |
     steps = state.get("env_steps", counters.get("env_steps"))
     advice = ("refusing to resume from it: put back the run's own checkpoint and files, or "
               "train in a new workdir")
+    read_metrics_rows(metrics_path)  # a damaged line is named before anything is written
     if not isinstance(steps, int) or isinstance(steps, bool) \
             or steps != counters.get("env_steps", steps):
         raise common.UserError(f"{path}: its env steps ({steps!r}, loop "
@@ -290,13 +304,39 @@ def _already_trained(workdir: str) -> dict:
     return final
 
 
+class Interrupted(Exception):
+    """Training was interrupted (Ctrl-C, SIGINT): the message says at which step and where
+    ``--resume`` continues; ``main`` prints it and exits 130."""
+
+
+def _interrupted(workdir: str, run) -> Interrupted:
+    """The line for a run interrupted while ``run`` (a RunWriter, or None before it opened)
+    trained: the step it was at and the checkpoint ``--resume`` continues from."""
+    resume = f"launchers.train --workdir={workdir} --resume"
+    loop = getattr(run, "loop", None)
+    if loop is None:
+        return Interrupted(f"interrupted before training started; {resume} continues from "
+                           "the run's last checkpoint (step 0 without one)")
+    last = run.last_ckpt
+    if last is None:
+        return Interrupted(f"interrupted at step {loop.env_steps}; --resume continues from "
+                           f"step 0 (no checkpoint was written yet): {resume}")
+    return Interrupted(f"interrupted at step {loop.env_steps}; --resume continues from step "
+                       f"{last} ({resume})")
+
+
 def train(config, workdir: str, *, resume: bool = False, progress: bool = True) -> dict:
     """Trains (or resumes) the run in ``workdir``; returns final.json's content.
 
     Everything is checked and built (config ranges, environment, agent) before the first file
     is written, so a refused command leaves nothing behind; then the run directory's lock
     (``runs.RunLock``) is held until the end. A non-finite action, loss or parameter stops
-    training (``common.RunFailed``) with ``latest.pt`` still the last finite checkpoint."""
+    training (``common.RunFailed``) with ``latest.pt`` still the last finite checkpoint. A
+    KeyboardInterrupt (Ctrl-C) raises ``Interrupted``, naming the step and the checkpoint
+    ``--resume`` continues from. A finished run whose ``policy.pt`` is missing gets it back
+    from ``latest.pt`` (``restore_policy``)."""
+    if runs.is_finished(workdir) and not os.path.exists(runs.policy_checkpoint(workdir)):
+        return restore_policy(config, workdir)
     built = prepare(config, workdir)
     if built is None:
         return _already_trained(workdir)
@@ -304,18 +344,75 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
     # Nothing was written so far; from here on this process is the run's one writer.
     fresh = not os.path.exists(runs.config_path(workdir))
     os.makedirs(workdir, exist_ok=True)
+    run = None
+    try:
+        with runs.RunLock(workdir):
+            run = RunWriter(config, workdir, env, agent, resume=resume, progress=progress,
+                            fresh=fresh)
+            if run.final is not None:
+                return run.final
+            try:
+                while not run.done:
+                    run.loop.run(run.next_stop() - run.loop.env_steps)
+                    run.at_stop()
+            except NonFiniteError as err:
+                raise run.diverged(err) from None
+            return run.finish()
+    except KeyboardInterrupt:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback either
+        if run is not None and getattr(run, "tb", None) is not None:
+            run.tb.close()
+        raise _interrupted(workdir, run) from None
+
+
+def restore_policy(config, workdir: str) -> dict:
+    """A finished run (``final.json``) whose ``checkpoints/policy.pt`` is missing: rebuilds it
+    from ``checkpoints/latest.pt`` (a finished run's is at its last step: the same networks
+    ``finish`` saved) and says so; returns final.json's content. UserError, saying how to
+    recover, when there is no ``latest.pt`` or it is not the finished run's last state."""
+    final = runs.read_final(workdir)
+    policy, ckpt = runs.policy_checkpoint(workdir), runs.latest_checkpoint(workdir)
+    if not os.path.exists(ckpt):
+        raise common.UserError(
+            f"{workdir} finished training (final.json), but its trained policy {policy} is "
+            f"missing and there is no {ckpt} to rebuild it from: the trained networks are "
+            f"lost here; put back {policy} from a copy of the run (launchers.collect copies "
+            "it), or train the run again in a new workdir")
+    runs.check_config(config)
+    try:
+        env = runs.make_env(config, seed=int(config.seed))
+        runs.check_memory(config, env)
+        agent = runs.make_agent(config, env)
+    except (ValueError, TypeError) as e:
+        raise common.UserError(str(e)) from None
     with runs.RunLock(workdir):
-        run = RunWriter(config, workdir, env, agent, resume=resume, progress=progress,
-                        fresh=fresh)
-        if run.final is not None:
-            return run.final
+        if os.path.exists(policy):  # another process rebuilt it meanwhile
+            return _already_trained(workdir)
+        state = _read_train_state(ckpt)
+        counters = state["loop"].get("counters") or {}
+        steps = state.get("env_steps", counters.get("env_steps"))
+        redo = (f"put back {policy} from a copy of the run, or delete {runs.final_path(workdir)}"
+                f" and run launchers.train --workdir={workdir} --resume (it trains on from the "
+                "checkpoint and writes both again)")
+        if steps != final["env_steps"]:
+            raise common.UserError(
+                f"{workdir}: {policy} is missing, and {ckpt} was written at env step {steps}, "
+                f"not at the end of training ({runs.final_path(workdir)}: env step "
+                f"{final['env_steps']}), so the policy cannot be rebuilt from it; " + redo)
+        run_id, saved_id = runs.read_run_id(workdir), state.get("run_id")
+        if saved_id is not None and run_id is not None and saved_id != run_id:
+            raise common.UserError(
+                f"{workdir}: {policy} is missing, and {ckpt} was written by run {saved_id}, "
+                f"not by this run ({runs.run_id_path(workdir)}: {run_id}); " + redo)
+        runs.check_trained_method(workdir, config, state["loop"].get("agent"), ckpt)
         try:
-            while not run.done:
-                run.loop.run(run.next_stop() - run.loop.env_steps)
-                run.at_stop()
-        except NonFiniteError as err:
-            raise run.diverged(err) from None
-        return run.finish()
+            agent.load_state_dict(state["loop"]["agent"])
+        except checkpoint.CheckpointError as e:
+            raise common.UserError(f"{ckpt}: {e}") from None
+        checkpoint.save(policy, runs.policy_state(agent))
+    print(f"{workdir}: {policy} was missing; rebuilt it from {ckpt} (env step {steps}, the "
+          "run's last state)", file=sys.stderr)
+    return final
 
 
 class RunWriter:
@@ -530,8 +627,15 @@ def main(argv, overrides: dict[str, str]):
         raise common.UserError(f"--workdir {workdir} exists and is not a directory")
     if FLAGS.seed is not None and not 0 <= FLAGS.seed <= runs.MAX_SEED:
         raise common.UserError(f"--seed={FLAGS.seed} is out of range; valid: 0..{runs.MAX_SEED}")
-    config = run_config(workdir, FLAGS.task, FLAGS.method, FLAGS.seed, overrides)
-    train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
+    try:
+        config = run_config(workdir, FLAGS.task, FLAGS.method, FLAGS.seed, overrides)
+        train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
+    except KeyboardInterrupt:  # before the run directory was touched
+        print("interrupted before training started; nothing was written", file=sys.stderr)
+        sys.exit(130)
+    except Interrupted as e:
+        print(e, file=sys.stderr)
+        sys.exit(130)
 
 
 if __name__ == "__main__":

@@ -84,6 +84,31 @@ def fault_point() -> None:
         time.sleep(float(value))
 
 
+class NotADirectory(ValueError):
+    """An output directory that cannot exist: it, or a directory above it, is a file."""
+
+
+def check_output_dir(directory: str | os.PathLike) -> None:
+    """Checks, before any work, that files can be written into ``directory`` (created later if
+    missing): the directory, or the nearest one above it that exists, must be a directory
+    (``NotADirectory`` naming the file in the way), and a file must be creatable in it (a
+    temporary file is created and removed at once; an OSError names ``directory``: a read-only
+    disk, a missing permission)."""
+    directory = os.path.abspath(os.fspath(directory))
+    existing = directory
+    while not os.path.lexists(existing) and os.path.dirname(existing) != existing:
+        existing = os.path.dirname(existing)
+    if not os.path.isdir(existing):
+        where = "is a file" if existing == directory else f"is under {existing}, a file"
+        raise NotADirectory(f"{directory} {where}, not a directory")
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".write-check.", suffix=TEMP_SUFFIX, dir=existing)
+    except OSError as err:
+        raise OSError(err.errno, err.strerror, directory) from None
+    os.close(fd)
+    os.unlink(tmp)
+
+
 @contextlib.contextmanager
 def atomic_path(path: str | os.PathLike, *, durable: bool = False) -> Iterator[str]:
     """Yields the name of a new temporary file beside ``path`` (parent directories are created)

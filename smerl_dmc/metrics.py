@@ -10,14 +10,24 @@
 (loss columns are means over the episode's gradient steps, NaN before learning starts).
 ``CsvLogger`` appends such rows to ``metrics.csv``; a row with new keys rewrites the file
 atomically with the widened header.
+
+TensorBoard (``tensorboard --logdir RUNS``; when ``torch.utils.tensorboard`` imports, i.e. the
+``tensorboard`` package is installed): ``TensorboardLog`` writes a run's training episodes into
+``DIR/tb`` (``train/<key>`` for every number of the row, ``train/return/latent_<z>`` the
+episode's task return under its latent, ``train/gate_open`` the share of the last
+``GATE_WINDOW`` episodes whose gate was open: for SMERL, whose own return reached the
+threshold), and ``write_eval_events`` an evaluation (``eval/<condition>/reported_return``,
+``.../selected_latent`` per level index, ``.../level_mean`` at the run's env steps). Events are
+output only: nothing reads them back.
 """
 
 from __future__ import annotations
 
+import collections
 import csv
 import math
 import os
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
 from smerl_dmc import files
@@ -104,3 +114,104 @@ class CsvLogger:
             for r in rows:
                 writer.writerow([r.get(key, "") for key in fieldnames])
         self.fieldnames = list(fieldnames)
+
+
+# Episodes behind ``train/gate_open`` (the share of recent episodes whose gate was open).
+GATE_WINDOW = 20
+
+
+def _summary_writer(logdir: str, **kwargs):
+    """A ``torch.utils.tensorboard.SummaryWriter`` on ``logdir``, or None without tensorboard."""
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:
+        return None
+    return SummaryWriter(logdir, **kwargs)
+
+
+def _number(value) -> float | None:
+    """``value`` as a float when it is a number (bools, numpy scalars included) and not NaN."""
+    if value is None or isinstance(value, (str, bytes)):
+        return None
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        return None
+    return None if math.isnan(v) else v
+
+
+class TensorboardLog:
+    """A training run's TensorBoard events (``episode(row)`` per metrics.csv episode row).
+
+    ``purge_step`` (a resumed run's checkpoint step): TensorBoard drops the events written
+    after it by the killed process, and the gate window is refilled from the episode rows of
+    the ``metrics.csv`` beside ``logdir`` up to that step, so a resumed run's curves are the
+    straight run's."""
+
+    def __init__(self, logdir: str, purge_step: int | None = None):
+        self.writer = _summary_writer(logdir, purge_step=purge_step, flush_secs=30)
+        self.gate: collections.deque = collections.deque(maxlen=GATE_WINDOW)
+        if self.writer is not None and purge_step:
+            self._refill_gate(os.path.join(os.path.dirname(os.path.abspath(logdir)),
+                                           "metrics.csv"), purge_step)
+
+    def _refill_gate(self, path: str, upto: int) -> None:
+        try:
+            with open(path, newline="") as f:
+                for r in csv.DictReader(f):
+                    if r.get("row") == "episode" and r.get("gate_open", "") not in ("", "nan") \
+                            and float(r["env_steps"]) <= upto:
+                        self.gate.append(float(r["gate_open"]) > 0)
+        except (OSError, ValueError, KeyError):
+            self.gate.clear()
+
+    def episode(self, row: Mapping) -> None:
+        if self.writer is None:
+            return
+        step = int(row["env_steps"])
+        for key, value in row.items():
+            v = _number(value)
+            if v is not None and key not in ("env_steps", "episode", "gate_open"):
+                self.writer.add_scalar(f"train/{key}", v, step)
+        ret, latent = _number(row.get("task_return")), _number(row.get("latent"))
+        if ret is not None and latent is not None:
+            self.writer.add_scalar(f"train/return/latent_{int(latent)}", ret, step)
+        if "gate_open" in row and _number(row["gate_open"]) is not None:
+            self.gate.append(bool(row["gate_open"]))
+            self.writer.add_scalar("train/gate_open", sum(self.gate) / len(self.gate), step)
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+
+
+def write_eval_events(logdir: str, name: str, result: Mapping, *, env_steps: int = 0) -> str | None:
+    """Writes an evaluation (an ``eval/<name>.json``'s content) as TensorBoard events into
+    ``logdir`` (the run's ``DIR/tb``): ``eval/<name>/reported_return`` and
+    ``eval/<name>/selected_latent`` at step = the level's index in ``result["levels"]`` (a
+    text ``eval/<name>/levels`` maps index to level), and ``eval/<name>/level_mean`` (the mean
+    reported return over the levels) at step ``env_steps`` (the run's training steps). Returns
+    ``logdir``, or None without tensorboard."""
+    writer = _summary_writer(logdir)
+    if writer is None:
+        return None
+    levels: Sequence = result.get("levels") or []
+    returns: Sequence = result.get("reported_return") or []
+    selected: Sequence = result.get("selected_latent") or []
+    try:
+        for i, value in enumerate(returns):
+            if _number(value) is not None:
+                writer.add_scalar(f"eval/{name}/reported_return", float(value), i)
+        for i, z in enumerate(selected):
+            if _number(z) is not None:
+                writer.add_scalar(f"eval/{name}/selected_latent", float(z), i)
+        finite = [float(v) for v in returns if _number(v) is not None]
+        if finite:
+            writer.add_scalar(f"eval/{name}/level_mean", sum(finite) / len(finite),
+                              int(env_steps))
+        if levels:
+            writer.add_text(f"eval/{name}/levels", "level index -> level: " + ", ".join(
+                f"{i}: {float(x):g}" for i, x in enumerate(levels)), int(env_steps))
+    finally:
+        writer.close()
+    return logdir

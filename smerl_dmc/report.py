@@ -77,6 +77,8 @@ from collections.abc import Iterable, Sequence
 
 import numpy as np
 
+from smerl_dmc import files
+
 # Where a run record does not say its method's place (``method_order``): after every ordered one.
 _UNORDERED = float("inf")
 
@@ -1109,6 +1111,13 @@ def _curves(ax, agg: dict, x=None) -> None:
                 label=f"dotted: {GATE_NEVER_OPENED}")
 
 
+def _savefig(fig, path: str) -> None:
+    """``fig`` as a PNG at ``path``, written atomically (``files.atomic_path``: an OSError, a
+    full disk say, names ``path``)."""
+    with files.atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=120, format="png")
+
+
 def _save_curves(fig, ax, title: str, path: str, legend_size: int) -> str:
     """The return axis, title and legend of a curves figure; writes and closes it."""
     import matplotlib.pyplot as plt
@@ -1117,7 +1126,7 @@ def _save_curves(fig, ax, title: str, path: str, legend_size: int) -> str:
     ax.set_title(title)
     ax.legend(fontsize=legend_size, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path)
     plt.close(fig)
     return path
 
@@ -1204,7 +1213,7 @@ def suboptimality_plot(runs, task, perturbation, path) -> str | None:
     ax.set_ylabel(f"{name} reported return")
     ax.set_title(f"{task} + {condition_label(perturbation)}")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path)
     plt.close(fig)
     return path
 
@@ -1261,7 +1270,7 @@ def sensitivity_plots(runs, task, perturbation, out) -> list[str]:
             featured = next(iter(mine.values())).get("featured")
             stem = f"sensitivity_{task}_{perturbation}" + ("" if featured else f"_{method}")
             path = os.path.join(out, f"{stem}_{tag}.png")
-            fig.savefig(path, dpi=120)
+            _savefig(fig, path)
             plt.close(fig)
             written.append(path)
     return written
@@ -1318,7 +1327,7 @@ def paths_plot(run: dict, path: str) -> str | None:
         ax.set_ylabel("y" if planar else "torso z")
         ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _savefig(fig, path)
     plt.close(fig)
     return path
 
@@ -1341,7 +1350,7 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
         if cross is not None:
             md.append(condition_tables(cross, task))
             p = os.path.join(out, f"aggregate_{task}.json")
-            with open(p, "w") as f:
+            with files.atomic_open(p) as f:
                 json.dump(condition_json(cross), f, indent=1)
             written["json"].append(p)
     if any(r.get("final") or r.get("training") for r in runs):
@@ -1353,8 +1362,8 @@ def make_report(runs: list[dict], out: str, *, reps: int = 2000) -> dict[str, li
         p = paths_plot(r, os.path.join(out, f"paths_{r['task']}_{r['label']}.png"))
         if p:
             written["png"].append(p)
-    summary = os.path.join(out, "report.md")
-    with open(summary, "w") as f:
+    summary = os.path.join(out, "report.md")  # last: a report.md is a whole report's
+    with files.atomic_open(summary) as f:
         f.write("\n".join(md))
     written["md"].insert(0, summary)
     return written
@@ -1370,7 +1379,7 @@ def _report_condition(runs, task, pert, out, md, written, reps) -> None:
     stats = rliable_statistics(agg, reps=reps)
     md.append(aggregate_tables(agg, task, pert, stats))
     p = os.path.join(out, f"aggregate_{task}_{pert}.json")
-    with open(p, "w") as f:
+    with files.atomic_open(p) as f:
         json.dump(aggregate_json(agg, stats), f, indent=1)
     written["json"].append(p)
     written["png"].append(robustness_plot(agg, task, pert,
@@ -1387,7 +1396,7 @@ def _report_condition(runs, task, pert, out, md, written, reps) -> None:
         if r["task"] == task and pert in r["evals"] and r.get("latent_tables", True):
             table = latent_table(r, pert)
             p = os.path.join(out, f"latents_{task}_{pert}_{r['label']}.md")
-            with open(p, "w") as f:
+            with files.atomic_open(p) as f:
                 f.write(table)
             written["md"].append(p)
     # Tables 4-5 in the summary: each SMERL group's lowest seed (seed 0 where it ran)
