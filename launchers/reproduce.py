@@ -62,12 +62,24 @@ FIXED_KEYS = {
 }
 
 
-def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str, dict]:
+def training_overrides(task: str, methods, preset: dict, user: dict,
+                       budget: int | None = None) -> dict[str, dict]:
     """Per method: the ``--config`` overrides of its training runs, the preset's and then the
     user's (a user value wins over the preset's), checked against that method's config.
+    ``budget``: the task's budget in env steps instead of the paper's; each method trains it
+    times its budget factor (RARL 5x), as ``total_steps`` (refused beside a
+    ``--config.total_steps``).
 
     A user key is passed to the methods whose config has it (a note names the others); a key that
     none of ``methods`` has, a bad value, or a key in ``FIXED_KEYS`` raises UserError."""
+    if budget is not None:
+        if isinstance(budget, bool) or not isinstance(budget, int) or budget < 1:
+            raise common.UserError(f"--budget={budget!r} is out of range; valid: a number of "
+                                   "env steps >= 1")
+        if "total_steps" in user:
+            raise common.UserError("--budget and --config.total_steps both set the budget: "
+                                   "give one (--budget scales with each method's budget "
+                                   "factor, --config.total_steps sets every run's)")
     for key in user:
         if key in FIXED_KEYS:
             raise common.UserError(f"reproduce does not take --config.{key}: {FIXED_KEYS[key]}")
@@ -79,6 +91,10 @@ def training_overrides(task: str, methods, preset: dict, user: dict) -> dict[str
     out = {}
     for m in methods:
         overrides = {k: str(v) for k, v in preset.items()}
+        if budget is not None:
+            from launchers import methods as methods_
+
+            overrides["total_steps"] = str(budget * methods_.get(m).budget_factor)
         overrides.update({k: v for k, v in user.items() if common.has_key(base[m], k)})
         try:
             config = common.apply_overrides(base[m], overrides)
@@ -141,12 +157,14 @@ def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | No
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
               seeds=None, parallel: int | None = None, config_overrides: dict | None = None,
               backend=None, population_size: int | None = None,
-              progress_every: float | None = progress.DEFAULT_EVERY) -> dict:
+              progress_every: float | None = progress.DEFAULT_EVERY,
+              budget: int | None = None) -> dict:
     """The protocol (module docstring) on ``backend`` (default: the local pool, ``parallel``
     runs at a time), through the same grid runner as launchers.sweep; ``population_size``:
     stage 2 trains compatible runs as populations (launchers.population) of at most that
     many members. ``progress_every``: seconds between the progress reports of the running
-    runs (sweep.run_grid)."""
+    runs (sweep.run_grid). ``budget``: the task's budget in env steps instead of the paper's,
+    scaled by each method's budget factor (``training_overrides``)."""
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -157,7 +175,7 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
     p = plan(task, preset, methods, seeds)
     user_overrides = dict(config_overrides or {})
     overrides = training_overrides(task, ("sac", "smerl") + p["methods"], p["overrides"],
-                                   user_overrides)
+                                   user_overrides, budget=budget)
     pairs = [(m, s) for m in p["methods"] for s in p["seeds"]]
     first = grid_runs(root, task, [("sac", 0)], overrides)
     grid.check_existing(first + grid_runs(root, task, [x for x in pairs if x != ("sac", 0)],
@@ -327,6 +345,8 @@ def define_flags() -> None:
     flags.DEFINE_list("methods", None, "methods (default: the preset's)")
     flags.DEFINE_list("seeds", None, "seeds (default: the preset's)")
     backends.define_flags(flags, "concurrent runs (default: every core); local Ray: its CPUs")
+    flags.DEFINE_integer("budget", None, "the task's budget in env steps instead of the paper's "
+                         "(each method trains it times its budget factor: RARL 5x)")
     flags.DEFINE_float("progress_every", progress.DEFAULT_EVERY,
                        "seconds between progress reports of the running runs (0: only at the end "
                        "of each stage)")
@@ -344,7 +364,7 @@ def main(argv, overrides: dict[str, str]):
                             methods=FLAGS.methods, seeds=FLAGS.seeds, parallel=FLAGS.parallel,
                             config_overrides=overrides, backend=backend,
                             population_size=backends.population_size(FLAGS),
-                            progress_every=FLAGS.progress_every)
+                            progress_every=FLAGS.progress_every, budget=FLAGS.budget)
     finally:
         if backend is not None:
             backend.close()

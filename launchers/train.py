@@ -9,8 +9,10 @@ returns in ``config.r_sac_episodes`` fresh stochastic episodes; for SAC seed 0 t
 mean is R_SAC, docs/protocol.md).
 
 ``--resume`` continues a killed run from its latest checkpoint, bit-identically on CPU; a finished
-run is not retrained. Override any config field with ``--config.X=...``, e.g.
-``--config.total_steps=20000 --config.agent.r_sac=-6.4``.
+run is not retrained. ``--extend --config.total_steps=N`` continues a finished run to a larger
+budget from its kept ``latest.pt``, equal to a run trained to N in one piece. Override any
+config field with ``--config.X=...``, e.g. ``--config.total_steps=20000
+--config.agent.r_sac=-6.4``.
 """
 
 from __future__ import annotations
@@ -572,6 +574,69 @@ class RunWriter:
         return final
 
 
+def extend_config(workdir: str, overrides: dict[str, str]):
+    """The config that continues the finished run in ``workdir`` to a larger budget (``--extend``
+    with ``--config.total_steps=N``, N above the run's): its saved config with the new
+    ``total_steps``. Refused (UserError) unless the run is finished, the command changes
+    total_steps alone and upward, and ``checkpoints/latest.pt`` (the whole training state,
+    written at the run's last step) is there to continue from."""
+    if not runs.is_finished(workdir):
+        raise common.UserError(f"--extend continues a finished run, and {workdir} has no "
+                               f"{os.path.basename(runs.final_path(workdir))}: continue an "
+                               "unfinished run with --resume")
+    if set(overrides) != {"total_steps"}:
+        others = sorted(set(overrides) - {"total_steps"})
+        raise common.UserError("--extend takes --config.total_steps=N (the larger budget) and "
+                               "no other override" + (f"; got {', '.join(others)}" if others
+                                                      else ""))
+    saved = runs.read_run_config(workdir)
+    config = runs.config_from_json(saved)
+    old = int(config.total_steps)
+    config = common.apply_overrides(config, overrides)
+    if int(config.total_steps) <= old:
+        raise common.UserError(f"--extend needs a budget above the run's: {workdir} was trained "
+                               f"for {old} env steps, this command asks for "
+                               f"{config.total_steps}")
+    ckpt = runs.latest_checkpoint(workdir)
+    if not os.path.exists(ckpt):
+        raise common.UserError(f"{workdir} cannot be extended: {ckpt}, its training state at "
+                               "the end (replay buffer, optimizers, random generators), is not "
+                               "there (launchers.collect does not copy it); train the larger "
+                               "budget in a new workdir")
+    return config
+
+
+def extend(config, workdir: str, *, progress: bool = True) -> dict:
+    """Continues the finished run in ``workdir`` to ``config.total_steps`` (``extend_config``):
+    its final.json, policy.pt and evaluations are kept under the old budget's name
+    (``final.<steps>.json``, ``checkpoints/policy.<steps>.pt``, ``eval.<steps>/``), then it
+    resumes from ``latest.pt``. Resuming is bit-exact and nothing a run computes depends on its
+    budget (the replay buffer never wraps below it: smerl_dmc/replay.py), so the result equals
+    a run trained to the larger budget in one piece (tests/test_run_safety.py); where the old
+    budget is not a multiple of ``log_every`` / ``checkpoint_every``, metrics.csv also keeps
+    the interval row written at the old end."""
+    with runs.RunLock(workdir):
+        final = runs.read_final(workdir)
+        old = int(final["env_steps"])
+        moves = [(runs.final_path(workdir),
+                  os.path.join(workdir, f"final.{old}.json")),
+                 (runs.policy_checkpoint(workdir),
+                  os.path.join(workdir, "checkpoints", f"policy.{old}.pt")),
+                 (os.path.join(workdir, "eval"), os.path.join(workdir, f"eval.{old}"))]
+        for _, dst in moves:
+            if os.path.exists(dst):
+                raise common.UserError(f"{dst} exists: {workdir} was extended from {old} env "
+                                       "steps before; move it away first")
+        # final.json last: until it moves, the directory still reads as the finished run
+        for src, dst in moves[1:] + moves[:1]:
+            if os.path.exists(src):
+                os.replace(src, dst)
+    print(f"{workdir}: extending from {old} to {config.total_steps} env steps (the "
+          f"{old}-step results are kept as final.{old}.json, checkpoints/policy.{old}.pt, "
+          f"eval.{old}/)", file=sys.stderr)
+    return train(config, workdir, resume=True, progress=progress)
+
+
 def define_flags() -> None:
     """Command-line flags; defined only when this module is the program (not when imported)."""
     flags.DEFINE_string("task", None, "task name (tasks.TASKS)")
@@ -580,6 +645,8 @@ def define_flags() -> None:
     flags.DEFINE_string("workdir", None, "run directory")
     flags.DEFINE_bool("resume", False, "continue a killed run from its latest checkpoint")
     flags.DEFINE_bool("progress", True, "print a progress line every log interval")
+    flags.DEFINE_bool("extend", False, "continue a finished run to a larger budget, "
+                      "--config.total_steps=N, from its kept checkpoints/latest.pt")
 
 
 def run_config(workdir: str, task: str | None, method: str | None, seed: int | None,
@@ -628,6 +695,9 @@ def main(argv, overrides: dict[str, str]):
     if FLAGS.seed is not None and not 0 <= FLAGS.seed <= runs.MAX_SEED:
         raise common.UserError(f"--seed={FLAGS.seed} is out of range; valid: 0..{runs.MAX_SEED}")
     try:
+        if FLAGS.extend:
+            extend(extend_config(workdir, overrides), workdir, progress=FLAGS.progress)
+            return
         config = run_config(workdir, FLAGS.task, FLAGS.method, FLAGS.seed, overrides)
         train(config, workdir, resume=FLAGS.resume, progress=FLAGS.progress)
     except KeyboardInterrupt:  # before the run directory was touched
