@@ -44,8 +44,9 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
             perturbation, options = conditions[perturbation]
         else:
             common.check_choice(f"perturbation or evaluation condition for {config.task}",
-                                perturbation, list(tasks.spec(config.task).perturbations)
-                                + list(conditions))
+                                perturbation, list(dict.fromkeys(
+                                    list(tasks.spec(config.task).perturbations)
+                                    + list(conditions))))  # (nav2d's 'wall' is both)
             options = runs.perturbation_options(config, perturbation)
     else:
         options = {}

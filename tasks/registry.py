@@ -54,6 +54,18 @@ def _check_perturbation(name, perturbation):
             f"{', '.join(valid)} (or None)")
 
 
+def _check_seed(seed):
+    """``seed`` as load takes it: None, an integer in [0, 2**32) or a RandomState; anything
+    else is a ValueError saying so (not numpy's casting message)."""
+    if seed is None or isinstance(seed, np.random.RandomState):
+        return seed
+    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, (int, np.integer)) \
+            or not 0 <= int(seed) < 2**32:
+        raise ValueError(f"seed must be None, an integer in [0, 2**32) or a "
+                         f"numpy.random.RandomState; got {seed!r}")
+    return int(seed)
+
+
 def _check_robot(name, robot):
     task = SPECS[name]
     if robot is None or (robot == "dm" and not task.robot_option):
@@ -171,7 +183,8 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
         hook = perturbations.PERTURBATION_CLASSES[perturbation](task, level, **opts)
     if adversary is not None:
         adversary_hook = adversary_hooks.AdversaryHook(task, adversary)  # validates the bound
-    env = _ENV_CLASSES[backend](task, task_name=name, perturbation=hook, random_state=seed)
+    env = _ENV_CLASSES[backend](task, task_name=name, perturbation=hook,
+                                random_state=_check_seed(seed))
     env.adversary = None
     if adversary is not None:
         adversary_hook.install(env)

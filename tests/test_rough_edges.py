@@ -473,3 +473,24 @@ def test_a_run_lock_copied_with_its_directory_is_not_said_to_have_ended(tmp_path
         pass
     assert (f"the previous training process (pid {live.pid}) ended without releasing the run "
             f"(killed or crashed: pid {live.pid} is not running)") in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("seed", ["x", 1.5, -1, 2**32, True])
+def test_tasks_load_names_a_bad_seed(seed):
+    import tasks
+
+    with pytest.raises(ValueError, match=r"seed must be None, an integer in \[0, 2\*\*32\)"):
+        tasks.load("nav2d", seed=seed)
+
+
+def test_record_lists_each_choice_once(tmp_path):
+    """nav2d's 'wall' is a perturbation and an evaluation condition: named once."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "launchers.record",
+         f"--workdir={os.path.join(ROOT, 'results', 'nav2d_paper', 'smerl-s0')}",
+         "--perturbation=bogus", f"--out={tmp_path / 'x.rrd'}"],
+        capture_output=True, text=True, env={**os.environ, "MUJOCO_GL": "disable"}, cwd=ROOT)
+    line = [x for x in proc.stderr.splitlines() if x.startswith("error:")][0]
+    assert proc.returncode == 2
+    valid = line.split("valid: ")[1].split(", ")
+    assert len(valid) == len(set(valid)) and "wall" in valid
