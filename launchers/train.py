@@ -361,9 +361,15 @@ def train(config, workdir: str, *, resume: bool = False, progress: bool = True) 
                 raise run.diverged(err) from None
             return run.finish()
     except KeyboardInterrupt:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: no traceback either
-        if run is not None and getattr(run, "tb", None) is not None:
-            run.tb.close()
+        # a second Ctrl-C during the clean-up: no traceback either; then the process's own
+        # handler again (train may run in a process that goes on, e.g. a test runner's worker,
+        # whose children would inherit an ignored SIGINT)
+        previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+        try:
+            if run is not None and getattr(run, "tb", None) is not None:
+                run.tb.close()
+        finally:
+            signal.signal(signal.SIGINT, previous)
         raise _interrupted(workdir, run) from None
 
 

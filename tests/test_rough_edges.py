@@ -130,8 +130,12 @@ def test_ctrl_c_says_where_resume_continues_and_exits_130(tmp_path):
     env = dict(ENV, SMERL_DMC_FAULT_SLEEP_IN_WRITE="0.3")  # each checkpoint write lasts 0.3 s
     cmd = [sys.executable, "-m", "launchers.train", *SAC, f"--workdir={wd}",
            *[f"--config.{k}={v}" for k, v in config.items()]]
+    # (a pytest-xdist worker ignores SIGINT and a child inherits that, so Python would install
+    # no KeyboardInterrupt handler: the child gets SIGINT's default disposition back, as a
+    # command started from a terminal has it)
     proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     try:
         deadline = time.time() + 120
         while not (wd / "checkpoints" / "latest.pt").exists() and time.time() < deadline \
@@ -494,3 +498,23 @@ def test_record_lists_each_choice_once(tmp_path):
     assert proc.returncode == 2
     valid = line.split("valid: ")[1].split(", ")
     assert len(valid) == len(set(valid)) and "wall" in valid
+
+
+def test_an_interrupted_train_call_leaves_the_process_sigint_handler_as_it_was(tmp_path,
+                                                                               monkeypatch):
+    """train() ignores a second Ctrl-C only during its clean-up: a process that goes on (a test
+    runner's worker, a notebook) keeps its own handler, and its children inherit no ignored
+    SIGINT."""
+    from launchers import configs, train
+
+    config = common.apply_overrides(configs.get_config("nav2d", "sac"),
+                                    {k: str(v) for k, v in TINY.items()})
+
+    def interrupt(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(train.RunWriter, "at_stop", interrupt)
+    before = signal.getsignal(signal.SIGINT)
+    with pytest.raises(train.Interrupted, match="interrupted at step"):
+        train.train(config, str(tmp_path / "run"), progress=False)
+    assert signal.getsignal(signal.SIGINT) is before
