@@ -608,14 +608,19 @@ def test_evaluation_workers_die_with_their_parent(tmp_path):
         workers = [int(p) for p in os.listdir(marks)]
         assert len(workers) == 2 and all(_alive(p) for p in workers)
         time.sleep(0.5)  # both are inside their level now, asleep for minutes
-        parent.send_signal(signal.SIGKILL)
-        parent.wait()
-        seconds = _wait_gone(workers, 10)
-        assert not any(_alive(p) for p in workers), f"workers outlived their parent by {seconds}s"
+        _kill_and_check_gone(parent, workers, "workers")
     finally:
         if parent.poll() is None:
             parent.kill()
         _kill_leftovers(workers)
+
+
+def _kill_and_check_gone(parent, pids, what):
+    """kill -9 of ``parent``; asserts ``pids`` are gone within 10 s."""
+    parent.send_signal(signal.SIGKILL)
+    parent.wait()
+    seconds = _wait_gone(pids, 10)
+    assert not any(_alive(p) for p in pids), f"{what} outlived their parent by {seconds}s"
 
 
 _SWEEP_DRIVER = '''
@@ -655,10 +660,7 @@ def test_sweep_and_reproduce_children_die_with_their_parent(tmp_path):
                 break
             time.sleep(0.05)
         assert children, "the job never started"
-        parent.send_signal(signal.SIGKILL)
-        parent.wait()
-        seconds = _wait_gone(children, 10)
-        assert not any(_alive(c) for c in children), f"children outlived it by {seconds}s"
+        _kill_and_check_gone(parent, children, "children")
     finally:
         if parent.poll() is None:
             parent.kill()
