@@ -300,12 +300,7 @@ class DiversityAgent:
         self.nets = Networks(self.policy_net, self.critic, self.discriminator, log_t)
         self.target_critic = self.nets.target_critic
         self.log_temperature = self.nets.log_temperature
-        # One fused Adam over every trained tensor (all share lr 3e-4; Adam is per-element, so
-        # this is the same as one optimiser per network, minus the per-call overhead).
-        self.optimizer = torch.optim.Adam(
-            [*self.policy_net.parameters(), *self.critic.parameters(),
-             *self.discriminator.parameters(), self.log_temperature],
-            lr=cfg.learning_rate, fused=True)
+        self._optimizer = None  # built on first use (``optimizer``)
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.target_critic.parameters())
         self._eye = torch.eye(k, device=self.device)
@@ -363,6 +358,20 @@ class DiversityAgent:
         self.last_episode: dict[str, Any] | None = None
 
     # =========================================================================== properties
+    @property
+    def optimizer(self) -> torch.optim.Adam:
+        """One fused Adam over every trained tensor (all share lr 3e-4; Adam is per-element, so
+        this is the same as one optimiser per network, minus the per-call overhead). Built on
+        first use: an agent loaded only to act (evaluation, recording) never builds one, and
+        so never imports torch's compiler stack, which an optimiser's construction does
+        (about 4 s per process here)."""
+        if self._optimizer is None:
+            self._optimizer = torch.optim.Adam(
+                [*self.policy_net.parameters(), *self.critic.parameters(),
+                 *self.discriminator.parameters(), self.log_temperature],
+                lr=self.config.learning_rate, fused=True)
+        return self._optimizer
+
     @property
     def num_latents(self) -> int:
         return self.config.num_latents

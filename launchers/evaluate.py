@@ -27,8 +27,11 @@ the selected latent per level; without ``--selection`` nothing changes.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import math
 import os
+import re
 import sys
 import time
 
@@ -38,6 +41,7 @@ import tasks
 from launchers import common, configs, runs
 from launchers.progress import LevelLines, format_eta
 from smerl_dmc import evaluation, files, metrics
+from tasks import detour, navigation
 
 FLAGS = flags.FLAGS
 
@@ -71,6 +75,128 @@ def resolve(config, name: str) -> str:
         return configs.resolve_condition(config.task, name, config.eval.force_mode)
     except ValueError as e:
         raise common.UserError(str(e)) from None
+
+
+@dataclasses.dataclass(frozen=True)
+class Condition:
+    """An evaluation condition of one's own, read from a small JSON file
+    (``read_condition_file``): ``perturbation`` (None: the world itself, one level 0) over
+    ``levels`` (None: the perturbation's whole grid), with ``options``, the tasks.load options of
+    the perturbation and of the world (nav2d: ``boxes``, ``start``)."""
+
+    name: str
+    perturbation: str | None
+    options: dict
+    levels: tuple[float, ...] | None
+    path: str
+
+    def describe(self) -> dict:
+        return {"name": self.name, "perturbation": self.perturbation, "options": self.options,
+                "levels": None if self.levels is None else list(self.levels),
+                "file": os.path.abspath(self.path)}
+
+
+CONDITION_KEYS = ("name", "perturbation", "options", "levels")
+_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+
+
+def read_condition_file(path: str, task: str) -> Condition:
+    """The condition ``path`` defines for ``task``, checked before any episode: a JSON object
+    ``{"name": N, "perturbation": P, "levels": [...], "options": {...}}`` (only ``name`` is
+    required; docs/protocol.md, "Conditions of one's own"). The name becomes the file
+    ``eval/<name>.json`` and may not be one of the task's protocol conditions; the options and
+    levels are checked by building the environment of the first and of the last level. Any
+    mistake is a UserError (exit 2) naming the file."""
+    data = common.read_json(path, "the condition file", "see docs/protocol.md, 'Conditions "
+                            "of one's own'")
+    where = f"condition file {path}"
+    if not isinstance(data, dict):
+        raise common.UserError(f"{where}: expected a JSON object with keys "
+                               f"{', '.join(CONDITION_KEYS)}")
+    unknown = sorted(set(data) - set(CONDITION_KEYS))
+    if unknown:
+        raise common.UserError(f"{where}: unknown key(s) {', '.join(unknown)}; valid: "
+                               f"{', '.join(CONDITION_KEYS)}")
+    name = data.get("name")
+    if not isinstance(name, str) or not _NAME.match(name):
+        raise common.UserError(f"{where}: 'name' must be a file name of letters, digits, '_', "
+                               f"'-' and '.', got {name!r}")
+    protocol = configs.eval_conditions(task)
+    if name in protocol or name in ("all", "force"):
+        raise common.UserError(f"{where}: {name!r} is a condition of the {task} protocol; "
+                               "give the file's condition a name of its own")
+    perturbation = data.get("perturbation")
+    if perturbation is not None and perturbation not in tasks.PERTURBATIONS.get(task, ()):
+        raise common.UserError(f"{where}: {task} has no perturbation {perturbation!r}; valid: "
+                               + ", ".join(tasks.PERTURBATIONS.get(task, ())))
+    options = data.get("options") or {}
+    if not isinstance(options, dict):
+        raise common.UserError(f"{where}: 'options' must be an object of tasks.load options")
+    for key in ("backend", "robot"):
+        if key in options:
+            raise common.UserError(f"{where}: option {key!r} is the run's (config.env), not "
+                                   "the condition's")
+    levels = data.get("levels")
+    if levels is not None:
+        if perturbation is None:
+            raise common.UserError(f"{where}: 'levels' needs a 'perturbation' (without one the "
+                                   "condition is the world itself, one level)")
+        if (not isinstance(levels, list) or not levels
+                or not all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                           for x in levels)):
+            raise common.UserError(f"{where}: 'levels' must be a non-empty list of numbers")
+        levels = tuple(float(x) for x in levels)
+    return Condition(name, perturbation, dict(options), levels, path)
+
+
+def condition_levels(config, condition: Condition) -> list[float]:
+    if condition.perturbation is None:
+        return [0.0]
+    if condition.levels is not None:
+        return list(condition.levels)
+    robot = config.env.get("robot", "dm")
+    return [float(x) for x in tasks.levels(config.task, condition.perturbation, robot)]
+
+
+def check_condition_builds(config, condition: Condition) -> None:
+    """Builds the condition's environment at its first and last level (a bad option, box,
+    start or level is one UserError naming the file, before any episode)."""
+    levels = condition_levels(config, condition)
+    for level in dict.fromkeys((levels[0], levels[-1])):
+        try:
+            runs.make_env(config, perturbation=condition.perturbation, level=level, seed=0,
+                          **condition.options)
+        except (ValueError, TypeError, KeyError) as e:
+            raise common.UserError(f"condition file {condition.path}: {e}") from None
+
+
+def world_reference_returns(config, condition: Condition, levels,
+                            label: str | None = None) -> dict | None:
+    """The exact best returns of the condition's worlds where ``tasks.detour`` solves them
+    (nav2d, static boxes): per level, the best return of a path from the world's start into the
+    goal that passes every box untouched (``passing_optimum``) and the best without the boxes
+    from the same start (``train_optimum``); the same fields as ``tasks.reference_returns``."""
+    if config.task != "nav2d":
+        return None
+    kw = None
+    passing = []
+    for i, level in enumerate(levels):
+        if label is not None:
+            print(f"[eval {label}] exact passing cost of world {i + 1}/{len(levels)} (level "
+                  f"{level:g}; tasks.detour trajectory optimisation, tens of seconds to "
+                  "minutes per world)", file=sys.stderr, flush=True)
+        env = runs.make_env(config, perturbation=condition.perturbation, level=level, seed=0,
+                            **condition.options)
+        task = env.task
+        kw = dict(start=task.start, goal=task.goal, goal_radius=task.goal_radius,
+                  radius=task.robot.radius, bound=navigation.BOUND)
+        boxes = task.built_boxes
+        passing.append(detour.best_return(boxes, **kw).best_return if boxes else math.nan)
+    free = detour.best_return([], **kw).best_return
+    passing = [free if math.isnan(x) else x for x in passing]
+    return {"train_optimum": free, "passing_optimum": passing,
+            "source": "tasks/detour.py trajectory optimisation (1 mm clearance), from the "
+                      "condition's start"}
 
 
 def selected_conditions(config, name: str | None) -> list[str]:
@@ -125,17 +251,23 @@ def check_output_dir(directory: str) -> None:
         raise common.UserError(f"cannot write the evaluation: {e}") from None
 
 
-def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, workers=None,
-             force: bool = False, progress: bool = True, selection: str | None = None,
+def evaluate(workdir: str, condition: str | Condition, *, n_select=None, n_report=None,
+             workers=None, force: bool = False, progress: bool = True, selection: str | None = None,
              budget: int | None = None) -> dict:
     """Evaluates the finished run in ``workdir`` on one evaluation condition (or the alias
-    ``force``) and writes ``eval/<condition>.json``; an existing file is returned unless
-    ``force``. With ``selection`` (and ``budget``, default K × n_select), the budgeted
-    selection phase instead, written to ``eval/budget/<condition>.<selection>-<budget>.json``."""
+    ``force``, or a ``Condition`` of one's own) and writes ``eval/<condition>.json``; an
+    existing file is returned unless ``force``. With ``selection`` (and ``budget``, default
+    K × n_select), the budgeted selection phase instead, written to
+    ``eval/budget/<condition>.<selection>-<budget>.json``."""
     config = runs.load_run_config(workdir)
     runs.read_final(workdir)  # refuses unfinished runs
-    condition = resolve(config, condition)
-    perturbation, cond_options = configs.eval_conditions(config.task)[condition]
+    own = condition if isinstance(condition, Condition) else None
+    if own is not None:  # a condition of one's own (read_condition_file)
+        check_condition_builds(config, own)
+        condition, perturbation, cond_options = own.name, own.perturbation, own.options
+    else:
+        condition = resolve(config, condition)
+        perturbation, cond_options = configs.eval_conditions(config.task)[condition]
     check_selection(selection, budget)
     agent = None
     if selection is None:
@@ -162,11 +294,15 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     workers = int(config.eval.workers if workers is None else workers)
     check_counts(n_select, n_report, workers)
     robot = config.env.get("robot", "dm")  # the run's robot (tasks.load option)
-    levels = [float(x) for x in tasks.levels(config.task, perturbation, robot)]
+    if own is not None:
+        levels = condition_levels(config, own)
+        options = dict(cond_options)
+    else:
+        levels = [float(x) for x in tasks.levels(config.task, perturbation, robot)]
+        options = {**tasks.options(config.task, perturbation), **cond_options}
+        options.pop("backend")  # the run's config.env decides the backend (and the robot)
+        options.pop("robot", None)
     workers = resolve_workers(workers, len(levels))
-    options = {**tasks.options(config.task, perturbation), **cond_options}
-    options.pop("backend")  # the run's config.env decides the backend (and the robot)
-    options.pop("robot", None)
     make_env = runs.eval_env_factory(config, perturbation, **cond_options)
     make_policy = functools.partial(runs.load_policy, workdir)
     # Loaded here first: an unreadable policy.pt is one clear error, not one per worker process.
@@ -179,13 +315,20 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
         episodes = (f"{budget} selection episodes in all" if selection is not None
                     else f"{n_select} selection episode{'s' if n_select != 1 else ''} per latent")
         print(f"[eval {label}] {len(levels)} levels x {int(agent.num_latents)} latents "
-              f"({episodes}, then {n_report} reported); starting {workers} worker "
-              f"process{'es' if workers != 1 else ''} (each loads the policy and builds its "
-              "environments first)", file=sys.stderr, flush=True)
+              f"({episodes}, then {n_report} reported); "
+              + ("in this process" if workers == 1 else
+                 f"starting {workers} worker processes (each loads the policy and builds its "
+                 "environments first)"), file=sys.stderr, flush=True)
     report = LevelLines(label, levels, workers) if progress else None
 
+    import torch
+
+    torch.set_num_threads(1)  # as in a worker process: the same episodes either way
+    # One worker: the levels run in this process, which holds the policy already (a spawned
+    # worker would import and load everything again first, seconds per evaluation).
+    where = dict(policy=agent) if workers == 1 else dict(make_policy=make_policy)
     out = evaluation.evaluate_perturbation(
-        make_env, levels, make_policy=make_policy, n_select=n_select, n_report=n_report,
+        make_env, levels, **where, n_select=n_select, n_report=n_report,
         seed=int(config.eval.seed), workers=workers, progress=report,
         **({} if selection is None else {"selection": selection, "budget": budget}))
     # Every latent on the unperturbed task: sub-optimality of the selected latents (Figure 8).
@@ -199,11 +342,17 @@ def evaluate(workdir: str, condition: str, *, n_select=None, n_report=None, work
     out.update({
         "task": config.task, "method": config.method, "seed": int(config.seed),
         "condition": condition, "perturbation": perturbation, "perturbation_options": options,
-        # exact best returns behind the level grid, where the task knows them (nav2d barrier)
-        "reference_returns": tasks.reference_returns(config.task, perturbation, levels),
+        # exact best returns behind the level grid, where the task knows them (nav2d barrier;
+        # a condition of one's own on nav2d: solved here for its worlds)
+        "reference_returns": (world_reference_returns(config, own, levels,
+                                                      label if progress else None)
+                              if own is not None
+                              else tasks.reference_returns(config.task, perturbation, levels)),
         "unperturbed_select_means": base["select_means"],
         "unperturbed_select_returns": base["select_returns"],
     })
+    if own is not None:
+        out["condition_file"] = own.describe()
     if selection is not None:
         os.makedirs(os.path.dirname(path), exist_ok=True)
     common.atomic_write_json(path, out)
@@ -240,6 +389,10 @@ def define_flags() -> None:
                         "evaluation condition (e.g. obstacle, force_pulse, force_sustained, "
                         "motor; 'force' = force_<config.eval.force_mode>), or 'all' (every "
                         "condition of the task); default: the run's config.eval.perturbations")
+    flags.DEFINE_string("condition_file", None,
+                        "a condition of one's own: a JSON file naming it, a perturbation, its "
+                        "levels and the world's options (nav2d: boxes, start); written to "
+                        "eval/<name>.json (docs/protocol.md, 'Conditions of one's own')")
     flags.DEFINE_integer("n_select", None, "selection episodes per latent (default: config.eval)")
     flags.DEFINE_integer("n_report", None, "reported episodes of the selected latent")
     flags.DEFINE_integer("workers", None, "processes (default: config.eval.workers; 0 = all cores)")
@@ -259,7 +412,13 @@ def main(argv):
     check_counts(*(1 if v is None else v for v in (FLAGS.n_select, FLAGS.n_report)),
                  0 if FLAGS.workers is None else FLAGS.workers)
     check_selection(FLAGS.selection, FLAGS.budget)
-    for p in selected_conditions(config, FLAGS.perturbation):
+    if FLAGS.condition_file is not None:
+        if FLAGS.perturbation is not None:
+            raise common.UserError("give --perturbation or --condition_file, not both")
+        chosen = [read_condition_file(FLAGS.condition_file, config.task)]
+    else:
+        chosen = selected_conditions(config, FLAGS.perturbation)
+    for p in chosen:
         evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
                  workers=FLAGS.workers, force=FLAGS.force, selection=FLAGS.selection,
                  budget=FLAGS.budget)

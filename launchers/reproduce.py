@@ -39,6 +39,7 @@ import shlex
 import sys
 import time
 
+import numpy as np
 from absl import flags
 
 import tasks
@@ -47,12 +48,21 @@ from launchers import backends, common, configs, grid, progress, runs, sweep
 FLAGS = flags.FLAGS
 
 # Per task: demo budgets that finish the whole pipeline in about 10 minutes on 2 cores.
+# Every method on 3 seeds, so that the demo's conclusion is a claim across seeds, not one seed's
+# float rounding; trained as populations (launchers.population: one process for SAC seeds 1-2,
+# one for the twelve K = 5 runs, about 2x the agent-steps per CPU-second of standalone runs
+# here) unless --trainer is given; 10k env steps each, evaluated on the barrier from one
+# side, so that the whole demo, install included, ends within 10 minutes on a 2-core machine
+# (both sides took 9m50s: results/demo_nav2d/README.md).
 DEMO = {
-    "nav2d": dict(total_steps=20_000, seeds=(0,),
+    "nav2d": dict(total_steps=10_000, seeds=(0, 1, 2),
                   methods=("sac", "sac_k", "diayn", "sac_diayn", "smerl"),
-                  eval={}, conditions=("barrier_plus", "barrier_minus"),
-                  record=("barrier_plus", 0.1)),
+                  eval={}, conditions=("barrier_plus",),
+                  record=("barrier_plus", 0.1), population_size=15),
 }
+#: ``reproduce(population_size=PRESET)``: the preset's trainer (the demo's populations; the
+#: paper preset's one process per run)
+PRESET = "preset"
 PAPER_SEEDS = (0, 1, 2)
 # Config keys reproduce sets itself: a --config override of them is refused.
 FIXED_KEYS = {
@@ -124,8 +134,9 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
         overrides = {"total_steps": p["total_steps"]}
         overrides.update({f"eval.{k}": v for k, v in p["eval"].items()})
         default_methods, default_seeds, rec = p["methods"], p["seeds"], p["record"]
-        conditions = p["conditions"]
+        conditions, size = p["conditions"], p.get("population_size")
     else:
+        size = None
         overrides, default_methods = {}, _default_methods()
         default_seeds, rec = PAPER_SEEDS, configs.PROTOCOLS[task].record
         conditions = tuple(configs.eval_conditions(task))
@@ -137,7 +148,7 @@ def plan(task: str, preset: str, methods=None, seeds=None) -> dict:
     except ValueError:
         raise common.UserError(f"--seeds must be integers, got {seeds}") from None
     return {"overrides": overrides, "methods": methods, "seeds": seeds, "record": rec,
-            "conditions": conditions}
+            "conditions": conditions, "population_size": size}
 
 
 def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | None = None,
@@ -156,15 +167,17 @@ def grid_runs(root: str, task: str, pairs, overrides: dict, *, r_sac: float | No
 
 def reproduce(task: str, *, preset: str = "paper", root: str | None = None, methods=None,
               seeds=None, parallel: int | None = None, config_overrides: dict | None = None,
-              backend=None, population_size: int | None = None,
+              backend=None, population_size: int | str | None = PRESET,
               progress_every: float | None = progress.DEFAULT_EVERY,
               budget: int | None = None) -> dict:
     """The protocol (module docstring) on ``backend`` (default: the local pool, ``parallel``
     runs at a time), through the same grid runner as launchers.sweep; ``population_size``:
     stage 2 trains compatible runs as populations (launchers.population) of at most that
-    many members. ``progress_every``: seconds between the progress reports of the running
-    runs (sweep.run_grid). ``budget``: the task's budget in env steps instead of the paper's,
-    scaled by each method's budget factor (``training_overrides``)."""
+    many members (None: one process per run; ``PRESET``: the preset's, populations of 15 for
+    the demo, one process per run for the paper preset). ``progress_every``: seconds between
+    the progress reports of the running runs (sweep.run_grid). ``budget``: the task's budget
+    in env steps instead of the paper's, scaled by each method's budget factor
+    (``training_overrides``)."""
     common.check_choice("task", task, tasks.TASKS)
     root = root or os.path.join("runs", task)
     if os.path.exists(root) and not os.path.isdir(root):
@@ -173,6 +186,8 @@ def reproduce(task: str, *, preset: str = "paper", root: str | None = None, meth
         raise common.UserError(f"--parallel={parallel} is out of range; valid: >= 1 (default: "
                                "every core)")
     p = plan(task, preset, methods, seeds)
+    if population_size == PRESET:
+        population_size = p["population_size"]
     user_overrides = dict(config_overrides or {})
     overrides = training_overrides(task, ("sac", "smerl") + p["methods"], p["overrides"],
                                    user_overrides, budget=budget)
@@ -247,6 +262,94 @@ def results_table(report_dir: str, task: str, conditions) -> str:
         for i, (v, w) in enumerate(zip(r, widths, strict=True))).rstrip()
     return "\n".join(["level-mean reported return per condition (mean over seeds [95% interval "
                       "over seeds]; higher is better):", fmt(header), *map(fmt, rows)])
+
+
+def _run_scores(run_dirs, conditions, max_steps: int) -> dict:
+    """Per method, per seed, per condition: the level-mean reported return and, from the
+    reported episodes' lengths (an episode ending before ``max_steps`` reached the goal), the
+    largest level up to which every level was passed (-inf: not even the first; None where the
+    file has no lengths), and how many levels were passed."""
+    out: dict = {}
+    for d in run_dirs:
+        config = sweep.read_json(os.path.join(d, "config.json"))
+        method, seed = config.get("method"), config.get("seed")
+        for c in conditions:
+            data = sweep.read_json(os.path.join(d, "eval", f"{c}.json"))
+            levels = data.get("per_level") or []
+            if not levels:
+                continue
+            lengths = [lv.get("report_lengths") for lv in levels]
+            upto = passed = None
+            if all(n is not None for n in lengths):  # (files written before they were kept)
+                ok = [all(n < max_steps for n in ns) for ns in lengths]
+                passed = sum(ok)
+                upto = float("-inf")
+                for lv, good in zip(levels, ok, strict=True):
+                    if not good:
+                        break
+                    upto = lv["level"]
+            out.setdefault(method, {}).setdefault(seed, {})[c] = {
+                "level_mean": float(np.mean([lv["reported_return"] for lv in levels])),
+                "passed_up_to": upto, "passed": passed, "levels": len(levels)}
+    return out
+
+
+def _separation(a: list[float], b: list[float], above: str, below: str) -> str:
+    """``above`` where every seed of A beats every seed of B, ``below`` where every seed of B
+    beats every seed of A, else "seeds overlap"."""
+    if min(a) > max(b):
+        return f"{above} on every seed"
+    if max(a) < min(b):
+        return f"{below} on every seed"
+    return "seeds overlap"
+
+
+def seed_claims(run_dirs, task: str, conditions, focus: str = "smerl") -> str:
+    """What the runs show across seeds, with every seed's numbers: per condition, each
+    method's per-seed level-mean and (nav2d: an episode ends early only at the goal) the level
+    up to which every level was passed; then ``focus`` against each other method, "... on
+    every seed" only where its worst seed beats the other's best (the one claim 3 seeds allow
+    without a model of the noise; an exact permutation test over seed labels gives it
+    p = 0.10 with 3 seeds each). "" without evaluations."""
+    scores = _run_scores(run_dirs, conditions, tasks.spec(task).episode_steps)
+    if not scores:
+        return ""
+    goal = task == "nav2d" and all(x[c]["passed_up_to"] is not None for by in scores.values()
+                                   for x in by.values() for c in x)
+    fmt_d = lambda d: "none" if d == float("-inf") else f"{d:g}"  # noqa: E731
+    lines = ["every seed: level-mean reported return" + (
+        " (passes every level up to D)" if goal else "")]
+    for c in conditions:
+        lines.append(f"  {c}")
+        for method, by_seed in scores.items():
+            cells = [f"s{seed} {x[c]['level_mean']:.1f}"
+                     + (f" (D {fmt_d(x[c]['passed_up_to'])})" if goal else "")
+                     for seed, x in sorted(by_seed.items()) if c in x]
+            if cells:
+                lines.append(f"    {method:<10} " + ", ".join(cells))
+    if focus in scores and len(scores) > 1:
+        lines.append(f"{focus} against each method (every seed of one beyond every seed of "
+                     "the other, or not):")
+        for c in conditions:
+            mine = [x[c] for x in scores[focus].values() if c in x]
+            for method, by_seed in scores.items():
+                theirs = [x[c] for x in by_seed.values() if c in x]
+                if method == focus or not mine or not theirs:
+                    continue
+                text = f"  {c:<14} {method:<10} level-mean " + _separation(
+                    [x["level_mean"] for x in mine], [x["level_mean"] for x in theirs],
+                    "higher", "lower")
+                if goal:
+                    text += "; passes " + _separation(
+                        [x["passed_up_to"] for x in mine], [x["passed_up_to"] for x in theirs],
+                        "further", "less far")
+                lines.append(text)
+    seeds = {s for by_seed in scores.values() for s in by_seed}
+    if len(seeds) < 3:
+        lines.append(f"({len(seeds)} seed(s): no claim across seeds can be made)")
+    lines.append("Numbers repeat bit for bit only on the same CPU model; what holds on every "
+                 "seed is what to expect on another machine.")
+    return "\n".join(lines)
 
 
 def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, population_size,
@@ -325,6 +428,9 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, popu
     table = results_table(out, task, conditions)
     if table:
         print("\n" + table)
+    claims = seed_claims(run_dirs, task, conditions)
+    if claims:
+        print("\n" + claims)
     if failed:
         print("\nFAILED runs: " + ", ".join(f"{r['name']} (log {r['log']})" for r in failed))
     figures = sorted({os.path.basename(f).split("_")[0] + "_*" for f in written["png"]})
@@ -363,7 +469,8 @@ def main(argv, overrides: dict[str, str]):
         summary = reproduce(FLAGS.task, preset=FLAGS.preset, root=FLAGS.root,
                             methods=FLAGS.methods, seeds=FLAGS.seeds, parallel=FLAGS.parallel,
                             config_overrides=overrides, backend=backend,
-                            population_size=backends.population_size(FLAGS),
+                            population_size=(backends.population_size(FLAGS)
+                                             if FLAGS["trainer"].present else PRESET),
                             progress_every=FLAGS.progress_every, budget=FLAGS.budget)
     finally:
         if backend is not None:

@@ -366,6 +366,12 @@ def config_from_json(data: dict) -> ml_collections.ConfigDict:
             merged[key].update(value)
         else:
             merged[key] = value
+    env = merged.get("env")
+    if (isinstance(env, dict) and "robot" not in env
+            and tasks.spec(merged["task"]).robot_option):
+        # a locomotion run saved without a robot was made when tasks.load's default robot
+        # was dm_control's (it is the preset's, Gym's, since): it keeps the robot it had
+        merged["env"] = {**env, "robot": "dm"}
     return ml_collections.ConfigDict(merged)
 
 

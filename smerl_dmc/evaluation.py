@@ -80,6 +80,8 @@ class EnvCache:
     def __init__(self, make_env: Callable[[float, int], dm_env.Environment]):
         self.make_env = make_env
         self._free: dict[float, list] = {}
+        self._seed_free: dict[float, bool] = {}
+        self._next: dict[tuple[float, int], Any] = {}  # built for (level, seed) by seed_free
         self.built = 0
 
     def _take(self, level: float):
@@ -97,6 +99,10 @@ class EnvCache:
         level = float(level)
         envs = []
         for s in seeds:
+            env = self._next.pop((level, int(s)), None)
+            if env is not None:
+                envs.append(env)
+                continue
             env = self._take(level)
             if env is not None:
                 env.reseed(int(s))
@@ -108,6 +114,18 @@ class EnvCache:
 
     def release(self, level: float, envs: Sequence) -> None:
         self._free.setdefault(float(level), []).extend(envs)
+
+    def seed_free(self, level: float, seed: int) -> bool:
+        """Whether the environments of ``level`` run the same episode whatever their seed under
+        deterministic actions (``seed_free_episodes``; False for an environment without it).
+        Looks at the environment the next ``get(level, [seed])`` returns (built here if none
+        is free, and kept for it)."""
+        level = float(level)
+        if level not in self._seed_free:
+            env, = self.get(level, [seed])
+            self._seed_free[level] = bool(getattr(env, "seed_free_episodes", False))
+            self._next[(level, int(seed))] = env
+        return self._seed_free[level]
 
 
 def check_budget(strategy: str, budget: int, num_latents: int) -> None:
@@ -265,7 +283,28 @@ def run_episodes(cache: EnvCache, level: float, policy: Any, latents: Sequence[i
                  seeds: Sequence[int], max_batch: int = 8, *, deterministic: bool = True,
                  ) -> tuple[np.ndarray, np.ndarray]:
     """One episode per (latent, seed), in lock-step batches of reused envs (deterministic
-    actions unless ``deterministic=False``: then the policy's own sampling noise)."""
+    actions unless ``deterministic=False``: then the policy's own sampling noise).
+
+    Where the level's environments are seed-free (``env.seed_free_episodes``: nav2d) and the
+    actions deterministic, every episode of a latent is the same episode: each latent runs once
+    and its return and length stand for all its seeds (the same seeds, selections and lengths
+    as running them all, tests/test_evaluation.py; a real policy's copies, each run in its own
+    batch, would differ only in the last bits of the batched policy call)."""
+    latents = [int(z) for z in latents]
+    seeds = [int(s) for s in seeds]
+    if deterministic and len(set(latents)) < len(latents) and cache.seed_free(level, seeds[0]):
+        first = {}
+        for i, z in enumerate(latents):
+            first.setdefault(z, i)
+        unique = list(first)
+        r, n = _run_batches(cache, level, policy, unique, [seeds[first[z]] for z in unique],
+                            max_batch, deterministic)
+        where = [unique.index(z) for z in latents]
+        return r[where], n[where]
+    return _run_batches(cache, level, policy, latents, seeds, max_batch, deterministic)
+
+
+def _run_batches(cache, level, policy, latents, seeds, max_batch, deterministic):
     returns, lengths = [], []
     for i in range(0, len(seeds), max_batch):
         envs = cache.get(level, seeds[i:i + max_batch])
@@ -320,6 +359,7 @@ def evaluate_level(
         "select_seeds": sel_seeds,
         "selected_latent": selected,
         "report_returns": rep_returns.tolist(),
+        "report_lengths": rep_lengths.tolist(),
         "report_seeds": rep_seeds,
         "reported_return": float(rep_returns.mean()),
         "env_steps": int(sel_lengths.sum() + rep_lengths.sum()),
@@ -388,6 +428,7 @@ def evaluate_level_budgeted(
         "select_order": chosen["order"],
         "selected_latent": selected,
         "report_returns": rep_returns.tolist(),
+        "report_lengths": rep_lengths.tolist(),
         "report_seeds": rep_seeds,
         "reported_return": float(rep_returns.mean()),
         "env_steps": steps[0] + int(rep_lengths.sum()),

@@ -27,6 +27,10 @@ class SmerlTask(composer.Task):
     """Base class: an arena with one robot, a reward and a termination rule."""
 
     task_name: str = ""
+    #: whether an episode draws nothing from the environment's RNG (fixed start, no noise): a
+    #: deterministic policy then runs the same episode whatever the seed, and evaluation runs
+    #: it once for all its seeds (smerl_dmc/evaluation.py ``run_episodes``)
+    seed_free_episodes: bool = False
 
     def __init__(self, arena, robot, *, physics_timestep: float, substeps: int,
                  max_episode_steps: int):

@@ -114,7 +114,7 @@ def _gym_model(name: str):
 
 
 def _dm_model(name: str):
-    env = tasks.load(name, seed=0)
+    env = tasks.load(name, seed=0, robot="dm")
     physics = env.physics
     robot = env.task.robot
     cal = robot.spec.force
@@ -194,7 +194,7 @@ def robot_sizes(name: str) -> dict:
     dm_hip, dm_foot = _robot(name).standing_leg
     gym_spec = _robot(name).calibration_model
     gym_hip, gym_foot = gym_spec.standing_leg
-    env = tasks.load(name, seed=0)
+    env = tasks.load(name, seed=0, robot="dm")
     robot = env.task.robot
     dm = _model_summary(env.physics.model.ptr, robot.spec.name + "/", dm_hip, dm_foot,
                         robot.spec.substeps)
@@ -234,7 +234,7 @@ def calibrate(name: str, protocol: str = "air") -> dict:
 
 
 def healthy_check(name: str, seconds: float = 3.0) -> dict:
-    env = tasks.load(name, seed=0)
+    env = tasks.load(name, seed=0, robot="dm")
     env.reset()
     task = env.task
     robot = task.robot

@@ -104,6 +104,14 @@ class _Extras:
         self._reset_next_step = True
 
     @property
+    def seed_free_episodes(self) -> bool:
+        """Whether this environment's episodes draw nothing from its RNG (the task's
+        ``seed_free_episodes``, and the perturbation's ``seed_free``, e.g. nav2d with or without
+        its boxes): a deterministic policy then runs the same episode whatever the seed."""
+        return bool(self._task.seed_free_episodes) and (
+            self.perturbation is None or bool(self.perturbation.seed_free))
+
+    @property
     def level_settable(self) -> bool:
         """Whether ``set_level`` works here (a force, motor or obstacle perturbation)."""
         return self.perturbation is not None and self.perturbation.level_settable

@@ -223,20 +223,20 @@ _SAME_SIZE = {"dm": 1.0, "gym": 1.0}
 
 CHEETAH_GOAL = TaskSpec(
     name="cheetah_goal", task_class=CheetahGoal, episode_steps=500,
-    robots={"dm": CHEETAH, "gym": GYM_CHEETAH},
+    robots={"dm": CHEETAH, "gym": GYM_CHEETAH}, default_robot="gym",
     levels={"obstacle": grid(0.0, 0.55, 0.05), "force": grid(100.0, 1900.0, 100.0),
             "motor": _MOTOR},
     obstacle=ObstacleAnchor(x=0.001, size_scale=_SAME_SIZE),  # the official wall position
 )
 WALKER_VELOCITY = TaskSpec(
     name="walker_velocity", task_class=WalkerVelocity, episode_steps=200,
-    robots={"dm": WALKER, "gym": GYM_WALKER},
+    robots={"dm": WALKER, "gym": GYM_WALKER}, default_robot="gym",
     levels={"obstacle": grid(0.0, 0.575, 0.025), "force": _VELOCITY_FORCE, "motor": _MOTOR},
     obstacle=ObstacleAnchor(x=2.5, size_scale=_SAME_SIZE),
 )
 HOPPER_VELOCITY = TaskSpec(
     name="hopper_velocity", task_class=HopperVelocity, episode_steps=200,
-    robots={"dm": HOPPER, "gym": GYM_HOPPER},
+    robots={"dm": HOPPER, "gym": GYM_HOPPER}, default_robot="gym",
     levels={"obstacle": grid(0.0, 0.575, 0.025), "force": _VELOCITY_FORCE, "motor": _MOTOR},
     obstacle=ObstacleAnchor(x=2.5, size_scale={"dm": 0.697, "gym": 1.0}),
 )

@@ -2,8 +2,11 @@
 
 Start (0, 0), goal (3.5, 3.5), action in [-1, 1]^2 = displacement per control step, arena
 [-4, 4]^2, reward ``-|p - goal|`` after the step, terminate when ``|p - goal| <= 0.5``, 100 steps.
-Observation ``point/position`` = (x, y). Control dt 0.1 s = 5 physics steps of 0.02 s (the time
-scale is arbitrary for a kinematic task; this one keeps wall contacts stiff, docs/tasks.md).
+Observation ``point/position`` = (x, y). Control dt 0.1 s = 5 physics steps of 0.02 s in the
+default world (the training task: no box), 200 steps of 0.5 ms in a world with a box (the
+barrier, a wall, ``boxes``): solid contact, the point overlaps a box by at most one substep's
+travel, 7.1 mm at full speed (docs/tasks.md "solid contact"). The time scale is arbitrary for a
+kinematic task; the dead-beat servo moves the point by its action whatever the timestep.
 
 Test worlds of one's own (``tasks.load("nav2d", boxes=[...], start=(x, y))``, docs/tasks.md):
 ``boxes`` are static boxes of the task's world, built by the same prop as the barrier and the
@@ -31,11 +34,19 @@ GOAL = (3.5, 3.5)
 GOAL_RADIUS = 0.5
 BOUND = 4.0
 CONTROL_TIMESTEP = 0.1
+#: physics steps per control step in the default world (no box): the training task's physics,
+#: unchanged bit for bit by the contact timestep below
 SUBSTEPS = 5
+#: physics steps per control step in a world with a box. Contact starts only once the sphere
+#: overlaps a box, so the overlap reaches one substep's travel before the contact acts: at
+#: most sqrt(2) / CONTACT_SUBSTEPS = 7.1 mm at full speed (|a|_inf = 1), then it is pushed
+#: out (the 5 substeps of the default world let it 0.2-0.28 m in, and through slits narrower
+#: than its diameter; docs/tasks.md "solid contact")
+CONTACT_SUBSTEPS = 200
 POINT_RADIUS = 0.25
 #: the least half size of a box: the barrier's half-thickness, the thickness the walls were made
-#: solid at (one physics substep moves the point by up to 0.283 m: a box thinner than that
-#: minus the point's radius can be tunnelled through, docs/tasks.md "walls are solid")
+#: solid at with 5 substeps (one moved the point by up to 0.283 m: a box thinner than that
+#: minus the point's radius could be tunnelled through, docs/tasks.md "walls are solid")
 MIN_BOX_HALF_SIZE = 0.1
 BOX_KEYS = ("center", "half_size", "angle")
 
@@ -121,6 +132,7 @@ def _describe(box: detour.Box) -> str:
 
 class Nav2D(SmerlTask):
     task_name = "nav2d"
+    seed_free_episodes = True  # the start is fixed and nothing is drawn (initialize_robot)
 
     def __init__(self, max_episode_steps: int | None = None, start=START, goal=GOAL,
                  goal_radius: float = GOAL_RADIUS, boxes=None):
@@ -144,11 +156,41 @@ class Nav2D(SmerlTask):
             size=(self._goal_radius, 0.005), rgba=(0.2, 0.8, 0.2, 0.5))
         self._boxes = box_list
         self._boxes_prop = None
+        self._built_boxes: list[detour.Box] = []
         if box_list:  # (none: the default world's model, unchanged)
-            self._boxes_prop = Walls(box_list, solimp=robot.SOLIMP, solref=robot.contact_solref,
-                                     half_height=NAV2D.barrier.half_height, name="boxes",
-                                     geom_prefix="box")
-            arena.attach(self._boxes_prop)
+            self._boxes_prop = self.add_boxes(box_list, name="boxes", geom_prefix="box")
+
+    def add_boxes(self, boxes, *, name: str, geom_prefix: str = "wall") -> Walls:
+        """Builds static boxes (``detour.Box``) into this world and returns their prop (a
+        ``Walls``, attached to the arena): the world's own ``boxes``, the barrier and the walls
+        are all built here, with the point's contact and the barrier's height. The first box
+        switches the world to the contact timestep (``CONTACT_SUBSTEPS``; solid contact,
+        docs/tasks.md); a world without one keeps the default world's physics bit for bit.
+        Only before the environment is built (it compiles the model)."""
+        boxes = list(boxes)
+        if self._robot.compiled:
+            raise RuntimeError("nav2d boxes must be added before the environment is built")
+        if boxes and not self.solid_contact:
+            h = CONTROL_TIMESTEP / CONTACT_SUBSTEPS
+            self._robot.set_physics_timestep(h)
+            self.set_timesteps(control_timestep=CONTROL_TIMESTEP, physics_timestep=h)
+        robot = self._robot
+        prop = Walls(boxes, solimp=robot.SOLIMP, solref=robot.contact_solref,
+                     half_height=self.spec.barrier.half_height, name=name, geom_prefix=geom_prefix)
+        self._arena.attach(prop)
+        self._built_boxes += boxes
+        return prop
+
+    @property
+    def built_boxes(self) -> list[detour.Box]:
+        """Every box built into this world (its own ``boxes`` and a perturbation's, where they
+        stood when built): what ``tasks.detour`` needs for the exact passing cost."""
+        return list(self._built_boxes)
+
+    @property
+    def solid_contact(self) -> bool:
+        """Whether the world steps at the contact timestep (it has a box)."""
+        return self.physics_steps_per_control_step == CONTACT_SUBSTEPS
 
     @property
     def spec(self) -> TaskSpec:
@@ -210,11 +252,11 @@ NAV2D = TaskSpec(
     },
     planar=True,
     extent=(-1.0, 4.5, -1.0, 4.5),  # start, goal and the detours round a barrier or a wall
-    # One substep moves the point by at most sqrt(2) / SUBSTEPS = 0.283 m (the action is a
-    # per-control-step displacement in [-1, 1]^2), and contact starts once the sphere (radius
-    # 0.25) touches the face: 0.25 + 0.1 = 0.35 m leaves a 24% margin (tests/test_tasks.py
-    # sweeps approach phases and speeds against every level). The barrier is 4 m long: its far
-    # end lies beyond the arena (BOUND).
+    # 0.1 m half-thick: with the 5 substeps of the default world one substep moved the point by
+    # up to sqrt(2) / 5 = 0.283 m and 0.25 + 0.1 = 0.35 m kept it from tunnelling; a world with
+    # a box now steps at CONTACT_SUBSTEPS (at most 7.1 mm per substep, docs/tasks.md "solid
+    # contact"; tests/test_nav2d_barrier.py sweeps approach phases and speeds against every
+    # level). The barrier is 4 m long: its far end lies beyond the arena (BOUND).
     barrier=BarrierGeometry(length=4.0, half_thickness=0.1, half_height=0.5),
 )
 SPECS = (NAV2D,)

@@ -60,7 +60,7 @@ def parse_level(level) -> float:
         raise ValueError(f"level must be a number; got {level!r}") from None
 
 
-def check_level(spec, perturbation: str, level, robot: str = "dm") -> float:
+def check_level(spec, perturbation: str, level, robot: str | None = None) -> float:
     """``level`` as a float inside the range of the task's (``spec``, a TaskSpec) grid of
     ``perturbation`` on the ``robot`` kind, else ValueError (values between grid points are
     allowed)."""
@@ -88,6 +88,10 @@ class Perturbation:
     #: whether ``set_level`` can change the level of a built environment (the level does not
     #: shape the compiled model)
     level_settable = False
+    #: whether the perturbation draws nothing from the environment's RNG (a static box does;
+    #: a force or motor window whose timing is drawn does not): with a task whose episodes are
+    #: seed-free, the perturbed episodes are seed-free too (``env.seed_free_episodes``)
+    seed_free = False
 
     def __init__(self, task, level: float):
         self._task = task
@@ -603,7 +607,8 @@ BARRIER_PASSING_RETURN = {  # level D: best return passing the barrier
 
 class Walls(composer.Entity):
     """Static boxes (``detour.Box``; contype 2: they collide with the point only,
-    frictionless), ``half_height`` high."""
+    frictionless), ``half_height`` high. nav2d builds them through ``Nav2D.add_boxes``, which
+    gives them the point's contact and the world its contact timestep."""
 
     def _build(self, boxes, solimp, solref, half_height: float, name: str = "walls",
                geom_prefix: str = "wall"):
@@ -651,6 +656,8 @@ class WallPerturbation(Perturbation):
     ``reference_line(task)``: fixed in the world, whatever the start; ``spec.barrier`` sizes
     them)."""
 
+    seed_free = True  # static boxes
+
     name = "wall"
     OPTIONS = {"layout": "center"}
     TASK_FACTS = ("barrier",)
@@ -661,13 +668,12 @@ class WallPerturbation(Perturbation):
         self._geometry = geometry = task.spec.barrier
         self._segments = wall_segments(layout, self._level, *reference_line(task))
         self._boxes = [segment_box(sg, geometry) for sg in self._segments]
-        robot = task.robot
-        check_clear_of_start(self._boxes, task.start, robot.radius,
+        check_clear_of_start(self._boxes, task.start, task.robot.radius,
                              [f"the {layout} wall at level {self._level:g} (box {i})"
                               for i in range(len(self._boxes))])
-        self._prop = Walls(self._boxes, solimp=robot.SOLIMP, solref=robot.contact_solref,
-                           half_height=geometry.half_height)
-        task.arena.attach(self._prop)
+        # (the task builds them: the point's contact, and a box switches its world to the
+        # contact timestep; L = 0 builds none and leaves the default world's physics)
+        self._prop = task.add_boxes(self._boxes, name="walls")
 
     @property
     def layout(self) -> str:
@@ -705,6 +711,8 @@ class BarrierPerturbation(Perturbation):
     costs the best policy ``reference_returns`` (exact, precomputed from the default start) in
     the training world."""
 
+    seed_free = True  # static boxes
+
     name = "barrier"
     OPTIONS = {"side": "+"}
     TASK_FACTS = ("barrier",)
@@ -715,11 +723,8 @@ class BarrierPerturbation(Perturbation):
         self._side = side
         self._geometry = geometry = task.spec.barrier
         self._box = barrier_box(self._level, side, *reference_line(task), geometry)
-        robot = task.robot
         self._check_start(self._level)
-        self._prop = Walls([self._box], solimp=robot.SOLIMP, solref=robot.contact_solref,
-                           half_height=geometry.half_height, name="barrier")
-        task.arena.attach(self._prop)
+        self._prop = task.add_boxes([self._box], name="barrier")  # (see WallPerturbation)
 
     @property
     def side(self) -> str:

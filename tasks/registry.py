@@ -27,7 +27,6 @@ COMMON_OPTIONS = {"backend": "fast"}
 #: ``robot`` is ``"dm"`` (dm_control.suite's robots) or ``"gym"`` (the Gym models of the
 #: paper's code; tasks/robots.py, docs/tasks.md)
 ROBOT_TASKS = tuple(name for name, s in SPECS.items() if s.robot_option)
-ROBOT_OPTIONS = {"robot": "dm"}
 #: options that shape a task's world, with their defaults (``None``: the default world). They
 #: are kept out of ``options()`` (the options a run records with its evaluations): a world of
 #: one's own is for testing committed policies, not a training or evaluation setting. nav2d:
@@ -68,7 +67,9 @@ def _check_seed(seed):
 
 def _check_robot(name, robot):
     task = SPECS[name]
-    if robot is None or (robot == "dm" and not task.robot_option):
+    if robot is None:
+        return task.default_robot
+    if robot == "dm" and not task.robot_option:
         return "dm"  # (nav2d's point: only the default grids)
     if not task.robot_option:
         raise ValueError(f"task {name!r} has no robot option; tasks with one: "
@@ -79,10 +80,10 @@ def _check_robot(name, robot):
     return robot
 
 
-def levels(name: str, perturbation: str, robot: str = "dm") -> np.ndarray:
-    """The paper's level grid for (task, perturbation) on ``robot`` (``"dm"``: the hopper's
-    obstacle heights scaled to the dm hopper; ``"gym"``: the paper's, unscaled); see
-    docs/tasks.md."""
+def levels(name: str, perturbation: str, robot: str | None = None) -> np.ndarray:
+    """The paper's level grid for (task, perturbation) on ``robot`` (default: the task's
+    ``default_robot``, as ``load``; ``"dm"``: the hopper's obstacle heights scaled to the dm
+    hopper; ``"gym"``: the paper's, unscaled); see docs/tasks.md."""
     _check_name(name)
     _check_perturbation(name, perturbation)
     robot = _check_robot(name, robot)
@@ -104,7 +105,7 @@ def options(name: str, perturbation: str | None = None) -> dict:
     _check_name(name)
     opts = dict(COMMON_OPTIONS)
     if SPECS[name].robot_option:
-        opts.update(ROBOT_OPTIONS)
+        opts["robot"] = SPECS[name].default_robot
     if perturbation is not None:
         _check_perturbation(name, perturbation)
         opts.update(perturbations.PERTURBATION_CLASSES[perturbation].OPTIONS)
@@ -131,8 +132,9 @@ def load(name: str, *, perturbation: str | None = None, level: float = 0.0,
       seed: seed (or RandomState) of the environment's random number generator (initial
         states). ``None``: seeded from the OS.
       **options_: ``backend`` (``'fast'``, default, or ``'composer'``); locomotion tasks:
-        ``robot`` (``'dm'``, default: dm_control.suite's robot; ``'gym'``: the Gym model of the
-        paper's code, with its level grids ``levels(name, perturbation, 'gym')``); force: ``mode``
+        ``robot`` (``'gym'``, default: the Gym model of the official code, which every paper
+        preset trains and evaluates; ``'dm'``: dm_control.suite's robot, with its level grids
+        ``levels(name, perturbation, 'dm')``; ``spec(name).default_robot``); force: ``mode``
         (``'pulse'``: steps 10..15, default; ``'sustained'``: steps 10..end; ``'constant'``:
         steps 1..end of every episode, the official effective test) and ``scale``
         (overrides the per-robot calibration); wall: ``layout`` (``'center'``, ``'offset'``,

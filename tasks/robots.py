@@ -558,28 +558,44 @@ class PointRobot(composer.Entity):
     def _build(self, control_timestep: float, physics_timestep: float, radius: float = 0.25,
                mass: float = 1.0, height: float = 0.3, bound: float = 4.0):
         self._mjcf_root = root = mjcf.RootElement(model="point")
-        solref = (2 * physics_timestep, 1.0)  # the stiffest MuJoCo accepts (refsafe: 2 h)
+        self._control_timestep = float(control_timestep)
+        self._mass = float(mass)
         self._body = body = root.worldbody.add("body", name="point", pos=(0, 0, height))
         # Joint limits keep the centre inside [-bound, bound]^2 (the official env clips there).
         joint_kw = dict(type="slide", limited=True, range=(-bound, bound), damping=0,
-                        armature=0, solimplimit=self.SOLIMP, solreflimit=solref)
+                        armature=0, solimplimit=self.SOLIMP)
         self._jx = body.add("joint", name="x", axis=(1, 0, 0), **joint_kw)
         self._jy = body.add("joint", name="y", axis=(0, 1, 0), **joint_kw)
         # contype/conaffinity 2: collides with walls (same bits), never with the floor (bit 1);
         # condim 1: frictionless, so it slides along a wall instead of sticking to it.
         self._geom = body.add("geom", name="point", type="sphere", size=(radius,), mass=mass,
                               contype=2, conaffinity=2, condim=1, solimp=self.SOLIMP,
-                              solref=solref, rgba=(0.2, 0.4, 0.9, 1))
-        kv = mass / physics_timestep
-        for joint in (self._jx, self._jy):
-            root.actuator.add(
-                "general", name=joint.name, joint=joint, ctrllimited=True, ctrlrange=(-1, 1),
-                gaintype="fixed", gainprm=(kv / control_timestep,), biastype="affine",
-                biasprm=(0, 0, -kv),
-            )
-        self._solref = solref
+                              rgba=(0.2, 0.4, 0.9, 1))
+        self._actuators = [
+            root.actuator.add("general", name=joint.name, joint=joint, ctrllimited=True,
+                              ctrlrange=(-1, 1), gaintype="fixed", biastype="affine")
+            for joint in (self._jx, self._jy)]
         self._radius = radius
         self._cache = None
+        self.set_physics_timestep(physics_timestep)
+
+    def set_physics_timestep(self, physics_timestep: float) -> None:
+        """Tunes the servo and the contacts to physics timestep ``h`` (before compiling):
+        ``kv = mass / h`` (dead-beat, see the class docstring) and ``solref = (2 h, 1)`` on the
+        point and its joint limits (``contact_solref``: the boxes built afterwards take it).
+        nav2d calls it once, with its contact timestep, when the first box enters its world
+        (tasks/navigation.py); the values written for a timestep are those ``_build`` writes."""
+        h = float(physics_timestep)
+        solref = (2 * h, 1.0)  # the stiffest MuJoCo accepts (refsafe: 2 h)
+        kv = self._mass / h
+        for joint in (self._jx, self._jy):
+            joint.solreflimit = solref
+        self._geom.solref = solref
+        for actuator in self._actuators:
+            actuator.gainprm = (kv / self._control_timestep,)
+            actuator.biasprm = (0, 0, -kv)
+        self._solref = solref
+        self._physics_timestep = h
 
     def _build_observables(self):
         return _PointObservables(self)
@@ -605,6 +621,15 @@ class PointRobot(composer.Entity):
     @property
     def contact_solref(self):
         return self._solref
+
+    @property
+    def physics_timestep(self) -> float:
+        return self._physics_timestep
+
+    @property
+    def compiled(self) -> bool:
+        """Whether an environment has compiled this robot's model (``after_compile`` ran)."""
+        return self._cache is not None
 
     @property
     def body(self):

@@ -87,8 +87,11 @@ class TaskSpec:
         ``task_class(robot=kind)`` when the task has a robot option, else ``task_class()``.
       episode_steps: control steps per episode (the time limit; training and the agents'
         buffers read it from here).
-      robots: robot kind -> the robot's facts (``RobotFacts``); ``"dm"`` is the default. A task
-        with more than one kind has the ``robot`` option of ``tasks.load``.
+      robots: robot kind -> the robot's facts (``RobotFacts``). A task with more than one kind
+        has the ``robot`` option of ``tasks.load``.
+      default_robot: the kind ``tasks.load`` builds without a ``robot`` option: the one the
+        task's paper preset trains and evaluates (the locomotion tasks: ``"gym"``, the Gym
+        models of the official code).
       levels: perturbation -> the paper's level grid, in the order ``tasks.PERTURBATIONS``
         lists them. The obstacle's heights are scaled per robot kind (``obstacle.size_scale``),
         see ``grid``.
@@ -109,6 +112,7 @@ class TaskSpec:
     extent: tuple[float, float, float, float] | None = None
     obstacle: ObstacleAnchor | None = None
     barrier: BarrierGeometry | None = None
+    default_robot: str = "dm"
 
     def __post_init__(self):
         freeze = object.__setattr__
@@ -124,6 +128,9 @@ class TaskSpec:
         raise ValueError(f"task spec {self.name!r}: {message}")
 
     def _check(self) -> None:
+        if self.default_robot not in self.robots:
+            self._fail(f"default_robot {self.default_robot!r} is not one of its robots "
+                       f"({', '.join(self.robots)})")
         if getattr(self.task_class, "task_name", self.name) != self.name:
             self._fail(f"its task class {self.task_class.__name__} is named "
                        f"{self.task_class.task_name!r}")
@@ -182,23 +189,26 @@ class TaskSpec:
         """Whether ``tasks.load`` takes a ``robot`` option for this task."""
         return len(self.robots) > 1
 
-    def robot(self, kind: str = "dm") -> RobotFacts:
-        """The facts of the task's ``kind`` robot."""
+    def robot(self, kind: str | None = None) -> RobotFacts:
+        """The facts of the task's ``kind`` robot (default ``default_robot``)."""
+        kind = self.default_robot if kind is None else kind
         if kind not in self.robots:
             raise ValueError(f"unknown robot {kind!r} for task {self.name!r}; valid robots: "
                              f"{', '.join(self.robots)}")
         return self.robots[kind]
 
-    def grid(self, perturbation: str, robot: str = "dm") -> np.ndarray:
+    def grid(self, perturbation: str, robot: str | None = None) -> np.ndarray:
         """The level grid of ``perturbation`` on the ``robot`` kind (a new array): the
         paper's, the obstacle's heights times ``obstacle.size_scale[robot]``."""
+        robot = self.default_robot if robot is None else robot
         values = np.asarray(self.levels[perturbation], np.float64)
         if perturbation == "obstacle":
             values = np.round(self.obstacle.size_scale[robot] * values, 6)
         return values
 
-    def build(self, robot: str = "dm"):
-        """The composer task on the ``robot`` kind."""
+    def build(self, robot: str | None = None):
+        """The composer task on the ``robot`` kind (default ``default_robot``)."""
         if self.robot_option:
+            robot = self.default_robot if robot is None else robot
             return self.task_class(robot=robot)
         return self.task_class()

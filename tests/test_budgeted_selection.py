@@ -3,10 +3,10 @@
 import itertools
 import json
 import os
-import shutil
 
 import numpy as np
 import pytest
+from committed_runs import copy_run
 
 from smerl_dmc import evaluation
 
@@ -161,14 +161,6 @@ def test_exhaustive_at_k_times_n_select_is_the_default_protocol_episode_for_epis
             n = min(5, b["select_episodes"][z])
             assert b["select_returns"][z][:n] == a["select_returns"][z][:n]
         assert b["select_spent"] <= 25
-
-
-def copy_run(tmp_path):
-    wd = tmp_path / "smerl-s0"
-    for name in ("config.json", "final.json", "code.json", "checkpoints/policy.pt"):
-        os.makedirs(os.path.dirname(wd / name), exist_ok=True)
-        shutil.copy(os.path.join(COMMITTED, name), wd / name)
-    return str(wd)
 
 
 def assert_close_tree(got, want, path="", rtol=1e-5, atol=1e-6):

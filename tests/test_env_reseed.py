@@ -66,8 +66,12 @@ def run_and_record(env, actions, probe=None):
 def test_set_level_equals_env_built_at_that_level(backend, name, perturbation, start, level):
     """set_level(L) + reseed(s) on a used env == a fresh tasks.load(level=L, seed=s), bit for
     bit (observations, rewards, discounts and the whole physics state after every step)."""
-    fresh = tasks.load(name, perturbation=perturbation, level=level, seed=5, backend=backend)
-    used = tasks.load(name, perturbation=perturbation, level=start, seed=2, backend=backend)
+    # (the dm robots: random actions reach the 0.15 m box with the dm cheetah; the Gym robots'
+    # set_level: tests/test_gym_robots.py)
+    fresh = tasks.load(name, perturbation=perturbation, level=level, seed=5, backend=backend,
+                       robot="dm")
+    used = tasks.load(name, perturbation=perturbation, level=start, seed=2, backend=backend,
+                      robot="dm")
     actions = np.random.default_rng(1).uniform(-1, 1, (120,) + fresh.action_spec().shape)
     probe = _box_contacts if perturbation == "obstacle" else None
     expected, fresh_contacts = run_and_record(fresh, actions, probe)

@@ -201,3 +201,57 @@ def test_env_cache_moves_real_environments_across_levels_without_changing_result
              for i, lv in enumerate(levels)]
     assert reused == fresh
     assert reused[0]["select_means"] != reused[1]["select_means"]  # the level matters
+
+
+class SeedFreeEnv(ScriptedEnv):
+    """ScriptedEnv without the seed's noise: every episode of a latent is the same one."""
+
+    seed_free_episodes = True
+    steps_taken = 0
+
+    def __init__(self, level, seed):
+        super().__init__(level, seed)
+        self._noise = 0.0
+
+    def step(self, action):
+        SeedFreeEnv.steps_taken += 1
+        return super().step(action)
+
+
+def test_seed_free_envs_run_each_latent_once_for_all_its_seeds():
+    class SameButNotDeclared(SeedFreeEnv):
+        seed_free_episodes = False
+
+    SeedFreeEnv.steps_taken = 0
+    once = evaluation.evaluate_perturbation(SeedFreeEnv, [0.0, 1.0], policy=LatentEchoPolicy(),
+                                            n_select=3, n_report=4, seed=7)
+    assert SeedFreeEnv.steps_taken == 2 * 3 * (K + 1)  # one episode per latent, one reported
+    SeedFreeEnv.steps_taken = 0
+    every = evaluation.evaluate_perturbation(SameButNotDeclared, [0.0, 1.0],
+                                             policy=LatentEchoPolicy(), n_select=3, n_report=4,
+                                             seed=7)
+    assert SeedFreeEnv.steps_taken == 2 * 3 * (K * 3 + 4)
+    for a, b in zip(once["per_level"], every["per_level"], strict=True):
+        assert a == b  # seeds, returns, selection, env_steps: as if every episode had run
+
+
+def test_nav2d_episodes_are_seed_free_and_cheetah_episodes_are_not():
+    import tasks
+
+    actions = np.random.default_rng(0).uniform(-1, 1, (40, 2))
+
+    def trajectory(seed):
+        env = tasks.load("nav2d", perturbation="barrier", level=0.1, seed=seed)
+        assert env.seed_free_episodes
+        obs = [env.reset().observation["point/position"].copy()]
+        for a in actions:
+            ts = env.step(a)
+            obs.append(ts.observation["point/position"].copy())
+            if ts.last():
+                break
+        return np.array(obs)
+
+    np.testing.assert_array_equal(trajectory(1), trajectory(2))
+    assert tasks.load("nav2d").seed_free_episodes
+    assert not tasks.load("cheetah_goal").seed_free_episodes  # its initial state is drawn
+    assert not tasks.load("cheetah_goal", perturbation="force", level=300.0).seed_free_episodes

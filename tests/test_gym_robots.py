@@ -147,7 +147,7 @@ def test_reset_noise_is_not_clipped():
 
 
 def test_robot_option_registry_and_levels():
-    assert tasks.options("hopper_velocity")["robot"] == "dm"
+    assert tasks.options("hopper_velocity")["robot"] == "gym"  # the preset's, by default
     assert "robot" not in tasks.options("nav2d")
     np.testing.assert_allclose(tasks.levels("hopper_velocity", "obstacle", "gym"),
                                np.arange(24) * 0.025, atol=1e-9)
@@ -166,13 +166,13 @@ def test_robot_option_registry_and_levels():
     # the Gym hopper accepts the paper's top hurdle; the dm hopper's grid stops at 0.401
     assert load("hopper_velocity", perturbation="obstacle", level=0.575).perturbation
     with pytest.raises(ValueError, match="outside the range"):
-        tasks.load("hopper_velocity", perturbation="obstacle", level=0.575)
+        tasks.load("hopper_velocity", perturbation="obstacle", level=0.575, robot="dm")
 
 
 def test_states_of_the_two_robots_do_not_mix():
     state = load("walker_velocity", seed=0).get_state()
     with pytest.raises(ValueError, match="does not fit"):
-        tasks.load("walker_velocity", seed=0).set_state(state)
+        tasks.load("walker_velocity", seed=0, robot="dm").set_state(state)
 
 
 def test_tasks_gym_make_passes_the_robot():

@@ -304,11 +304,11 @@ def test_reproduce_forwards_overrides_to_every_training_run(tmp_path):
     tiny = {**TINY, "total_steps": 300, "log_every": 100, "checkpoint_every": 300,
             "final_episodes": 1, "eval.workers": 1}
     proc = launch("reproduce", "--task=nav2d", "--preset=demo", "--methods=sac,smerl",
-                  f"--root={root}", "--parallel=1", config=tiny)
+                  "--seeds=0", f"--root={root}", "--parallel=1", config=tiny)
     r_sac = json.load(open(root / "r_sac.json"))["r_sac"]
     for name in ("sac-s0", "smerl-s0"):
         cfg = json.load(open(root / name / "config.json"))
-        assert cfg["total_steps"] == 300  # the user's value, not the demo preset's 20k
+        assert cfg["total_steps"] == 300  # the user's value, not the demo preset's 10k
         assert cfg["agent"]["batch_size"] == 32 and cfg["eval"]["n_select"] == 1
         assert json.load(open(root / name / "final.json"))["env_steps"] == 300
     assert json.load(open(root / "smerl-s0" / "config.json"))["agent"]["r_sac"] == r_sac
@@ -318,7 +318,8 @@ def test_reproduce_forwards_overrides_to_every_training_run(tmp_path):
     # The same root with another value of an overridden key: refused before anything runs.
     mtime = os.path.getmtime(root / "reproduce.json")
     proc = launch("reproduce", "--task=nav2d", "--preset=demo", "--methods=sac,smerl",
-                  f"--root={root}", config={**tiny, "total_steps": 400}, check=False)
+                  "--seeds=0", f"--root={root}", config={**tiny, "total_steps": 400},
+                  check=False)
     assert "was trained with config.total_steps=300, this command asks for 400" in \
         one_line_error(proc)
     assert os.path.getmtime(root / "reproduce.json") == mtime
@@ -326,7 +327,8 @@ def test_reproduce_forwards_overrides_to_every_training_run(tmp_path):
 
 def test_a_saved_env_section_is_kept_as_saved_not_merged_with_the_presets():
     """A run saved before a preset gained an env option (walker_velocity's robot="gym") took
-    the task's default then: loading it must not give it the preset's robot."""
+    the task's default then, dm_control's robot: loading it must give it that robot, not the
+    preset's (nor today's default, which is the preset's)."""
     import tasks
     from launchers import configs, runs
 
@@ -334,7 +336,10 @@ def test_a_saved_env_section_is_kept_as_saved_not_merged_with_the_presets():
     assert config.env.robot == "gym"
     old = {**runs.config_to_json(config), "env": {}}
     loaded = runs.config_from_json(old)
-    assert loaded.env.to_dict() == {}
+    assert loaded.env.to_dict() == {"robot": "dm"}
+    nav = runs.config_from_json({**runs.config_to_json(configs.get_config("nav2d", "sac")),
+                                 "env": {}})
+    assert nav.env.to_dict() == {}  # (nav2d has one robot)
     def mass(env):  # the dm walker weighs 28.54 kg, Gym's 23.68 kg (docs/tasks.md)
         return float(env.physics.model.body_mass.sum())
 

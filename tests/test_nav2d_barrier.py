@@ -1,5 +1,6 @@
-"""nav2d walls and the barrier: solid at every approach phase and speed, and the exact cost of
-passing the barrier (tasks/detour.py) as stored with its level grid."""
+"""nav2d walls and the barrier: solid at every approach phase and speed (overlapped by at most
+1 cm), and the exact cost of passing the barrier (tasks/detour.py) as stored with its level
+grid."""
 
 import math
 
@@ -31,9 +32,18 @@ def _local(box, p):
     return float(d @ ex), float(d @ ey)
 
 
-def test_thickness_exceeds_one_substep_with_margin():
-    max_substep = math.sqrt(2) / navigation.SUBSTEPS  # |a|_inf <= 1 per control step
-    assert RADIUS + GEOMETRY.half_thickness >= 1.2 * max_substep
+def test_one_substep_of_a_box_world_moves_the_point_by_under_1cm():
+    """A world with a box steps at the contact timestep (tasks/navigation.py): one substep
+    carries the point at most sqrt(2) / CONTACT_SUBSTEPS (|a|_inf <= 1 per control step), the
+    most its sphere can overlap a box before the contact acts; far less than the thinnest
+    box's half-thickness plus the radius, so nothing can be tunnelled through."""
+    max_substep = math.sqrt(2) / navigation.CONTACT_SUBSTEPS
+    assert max_substep < 0.01
+    assert RADIUS + navigation.MIN_BOX_HALF_SIZE >= 20 * max_substep
+    for perturbation, level in (("barrier", -0.25), ("wall", 0.25)):
+        env = tasks.load("nav2d", perturbation=perturbation, level=level, seed=0)
+        assert env.task.solid_contact and env.physics.model.opt.timestep == pytest.approx(
+            navigation.CONTROL_TIMESTEP / navigation.CONTACT_SUBSTEPS, rel=1e-12)
 
 
 def _approaches(box, boxes):
@@ -75,17 +85,16 @@ def test_walls_are_solid_at_every_approach(perturbation, level, options):
         for p0, action in _approaches(box, boxes):
             env.reset()
             robot.set_position(env.physics, p0)
-            side0 = np.sign(_local(box, p0)[1])
             prev = p0
             for _ in range(6):
                 ts = env.step(action)
                 p = ts.observation["point/position"].copy()
-                # the centre is never inside a box (contact may let the sphere's skin in by up
-                # to one substep's travel, then pushes it back out on its own side)
-                assert min(b.distance(p) for b in boxes) > 0.0, (box, p0, action, p)
+                # the sphere overlaps no box by more than 1 cm (contact lets its skin in by up
+                # to one substep's travel, 7.1 mm, then pushes it back out on its own side)
+                assert min(b.distance(p) for b in boxes) > RADIUS - 0.01, (box, p0, action, p)
                 x0, y0 = _local(box, prev)
                 x1, y1 = _local(box, p)
-                if np.sign(y1) != side0 and y1 != 0.0:
+                if y0 * y1 < 0:
                     # it changed sides: only round an end (the crossing point is off the box)
                     x_cross = x0 + (x1 - x0) * y0 / (y0 - y1)
                     assert abs(x_cross) > half_len, ("through the wall", box, p0, action, p)

@@ -2,13 +2,15 @@
 
 Boxes block the point with the barrier's physics (the same prop), bad boxes and starts are
 ValueErrors naming the problem, the barrier and the walls stay on the default start-goal line
-whatever the start, and the default world is unchanged bit for bit."""
+whatever the start, and the default world is unchanged bit for bit (a world with a box steps at
+the contact timestep, tests/test_nav2d_contact.py)."""
 
 import hashlib
 import math
 
 import numpy as np
 import pytest
+from timesteps import hash_step
 
 import tasks
 from tasks import navigation, perturbations
@@ -40,17 +42,21 @@ def test_a_box_on_the_path_blocks_a_straight_rollout():
     assert ts.last() and ts.discount == 1.0 and len(path) == 101  # the time limit, never the goal
     assert total < free_return - 100
     box = env.task.boxes[0]
-    # The full-speed impact lets the sphere's skin in for a step (docs/tasks.md), then it
-    # settles at the face: its centre 0.35 (radius + half-thickness) before the box's centre.
-    assert min(float(box.distance(p)) for p in path) > 0.1
+    # The full-speed impact lets the sphere's skin in by under 1 cm (docs/tasks.md "solid
+    # contact"), then it settles at the face: its centre 0.35 (radius + half-thickness) before
+    # the box's centre.
+    assert min(float(box.distance(p)) for p in path) > RADIUS - 0.01
     along = (path - np.asarray(box.center)) @ np.array([1.0, 1.0]) / math.sqrt(2)
     assert np.all(along < -0.1 - 0.1)  # never in it, never past it
     assert along[-1] == pytest.approx(-(0.1 + RADIUS), abs=0.005)
-    # A box beside the path leaves the rollout bit for bit the default world's.
+    # A box beside the path leaves the rollout the default world's, to round-off: the world
+    # with a box steps at the contact timestep (200 substeps, not 5), and the dead-beat servo
+    # moves the point by its action at either.
     aside = {"center": (3.0, 0.5), "half_size": (0.3, 0.2), "angle": 0.3}
     beside, beside_return, _ = greedy(tasks.load("nav2d", seed=0, boxes=[aside]))
-    np.testing.assert_array_equal(beside, free)
-    assert beside_return == free_return
+    assert beside.shape == free.shape
+    np.testing.assert_allclose(beside, free, rtol=0, atol=1e-12)
+    assert beside_return == pytest.approx(free_return, abs=1e-12)
 
 
 def test_boxes_have_the_barriers_physics():
@@ -201,27 +207,31 @@ def test_boxes_and_start_together():
                                   _box_geoms(default, "barrier/")[0])
 
 
-# Recorded with the code before the world options existed (the same digest, below): for each
-# condition, the sha256 of every timestep (step type, observation, reward, discount, qpos,
-# qvel) of 150 steps of a fixed action sequence, and of the compiled model's MJCF.
+# For each condition, the sha256 of every timestep (step type, observation, reward, discount,
+# qpos, qvel) of 150 steps of a fixed action sequence, and of the compiled model's MJCF. The
+# default world's (None) were recorded with the code before the world options existed and are
+# unchanged by solid contact (its physics is the training task's, bit for bit); the barrier's
+# and the walls' were re-recorded when a world with a box moved to the contact timestep
+# (tasks/navigation.py CONTACT_SUBSTEPS; before: b04beb.., a19950.., 2a1fea.., a8a1c2..,
+# ca3710..; MJCF 43febb.., cb686e..).
 GOLDEN_STEPS = {
     (None, 0.0, ()): "8c681ddbfbb0c2bc1291d2364792b7d7efdfe91e5aa07489cd274cfad07c9449",
     ("barrier", 0.0, (("side", "+"),)):
-        "b04bebff47585b52e05fad3ae6582364e19741f5bff7d814f879dd35d1696e06",
+        "4abb4e59848f84f4eb3c7fe36323cdb63c98999a275c0e7f152689dcf57e8d6a",
     ("barrier", -0.2, (("side", "-"),)):
-        "a19950cc1e4fbe479d3623bfbeb2927aae16db7d9968dcbe05c54c03735e0fb3",
+        "c0f05d6688292820cc94766aee6d3d74db3aec5532e5284b0117552dcf6f0e7e",
     ("wall", 1.0, (("layout", "center"),)):
-        "2a1feabd6cee78be75002457ae6d7aa27bcd0c928182092da3d69f53e46e857b",
+        "9bd51d2ddc930a8f7e0969dda03b5abf75691d494b215a5058626f7fedba2981",
     ("wall", 2.0, (("layout", "u"),)):
-        "a8a1c2b6da2b5357537490e675160bda590c554b6614019ae6bf66ddb7b5ed76",
+        "0b0ceee47c1e4ebcccbdb397d81b04c31f3e98ff1c9d5a241853647fb195ae6a",
     ("wall", 0.5, (("layout", "offset"),)):
-        "ca371091d3a5662877c3a6f76967e0c1ec1b2c2ac2f8f8b02dbd14db545340af",
+        "252c1c37c4809ec0cc009af16ff1cd8f588934bc5a617c1b56b5ff68e7bbe747",
 }
 GOLDEN_MJCF = {
     (None, 0.0, ()): "2408a6099c2e56d2d7aeaeb942a0d3826f9b759234b560e0cc8b93ce5473b3a8",
-    ("barrier", 0.0, ()): "43febbd33f3033c0a64e31e15a8865e3ffb51e6fd0dbae2156aa427a2cdaacbc",
+    ("barrier", 0.0, ()): "ecb47cbbd907f7247f7fecb09798800d127cd2d0e271f5c9991cab5ba85a37cd",
     ("wall", 2.0, (("layout", "u"),)):
-        "cb686e23e442d3b10fdd730814f981f66163600d4e246c6a2a91667af286cfc5",
+        "ccaf6cca4e587b50b67dc696375f4157782277b52d084337160b40bb5ba2fef9",
 }
 
 
@@ -235,13 +245,7 @@ def _step_digest(env, n=150):
         else:
             a = np.clip(np.array([3.5, 3.5]) - ts.observation["point/position"], -1, 1)
         ts = env.step(a)
-        h.update(np.int64(ts.step_type).tobytes())
-        for v in ts.observation.values():
-            h.update(np.asarray(v, np.float64).tobytes())
-        h.update(np.float64(ts.reward if ts.reward is not None else np.nan).tobytes())
-        h.update(np.float64(ts.discount if ts.discount is not None else np.nan).tobytes())
-        h.update(np.asarray(env.physics.data.qpos).tobytes())
-        h.update(np.asarray(env.physics.data.qvel).tobytes())
+        hash_step(h, env, ts)
     return h.hexdigest()
 
 

@@ -91,7 +91,7 @@ def test_gym_obstacle_box_inherits_the_models_default_geom_class(name):
 
 @pytest.mark.parametrize("name", LOCOMOTION)
 def test_dm_obstacle_box_keeps_mujoco_default_contact(name):
-    env = tasks.load(name, perturbation="obstacle", level=0.3, seed=0)
+    env = tasks.load(name, perturbation="obstacle", level=0.3, robot="dm", seed=0)
     got = box_contact(env)
     assert got["contype"] == 1 and got["conaffinity"] == 1
     default = bare_geom_contact("<mujoco><worldbody></worldbody></mujoco>", "<worldbody>")
@@ -141,7 +141,8 @@ def test_gym_cheetah_pushed_over_the_top_obstacle_only_with_the_official_contact
 
     default = tasks.load("cheetah_goal", perturbation="obstacle", level=0.55, robot="gym",
                          seed=0)
-    dm_box = box_contact(tasks.load("cheetah_goal", perturbation="obstacle", level=0.55, seed=0))
+    dm_box = box_contact(tasks.load("cheetah_goal", perturbation="obstacle", level=0.55,
+                                    robot="dm", seed=0))
     g = int(default.physics.bind(default.perturbation.prop.geom).element_id)
     for field in CONTACT:  # the box as today's dm robots have it (contact is read per step)
         getattr(default.physics.model, "geom_" + field)[g] = dm_box[field]
@@ -199,7 +200,7 @@ def test_force_constant_on_official_dof_4_from_step_1_of_every_episode(name, lev
 
 def test_force_constant_on_the_dm_robots_uses_their_calibration():
     env = tasks.load("walker_velocity", perturbation="force", level=100.0, mode="constant",
-                     seed=0)
+                     robot="dm", seed=0)
     cal = tasks.spec("walker_velocity").robot("dm").force
     hook = env.perturbation
     assert hook.force == cal.sign * cal.scale * 100.0 and hook.window() == (1, math.inf)

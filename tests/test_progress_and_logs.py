@@ -242,7 +242,7 @@ def sweep_level_mean(path):
 def test_reproduce_prints_progress_then_a_short_summary(tmp_path):
     root = tmp_path / "demo"
     proc = check(launch("reproduce", "--task=nav2d", "--preset=demo", "--methods=smerl",
-                        f"--root={root}", "--parallel=2", "--progress_every=1",
+                        "--seeds=0", f"--root={root}", "--parallel=2", "--progress_every=1",
                         config={**TINY, "total_steps": 200}))
     err = proc.stderr.splitlines()
     assert err[0].startswith("reproduce nav2d (demo preset): 1 methods (smerl) x 1 seeds (0) "
@@ -250,7 +250,7 @@ def test_reproduce_prints_progress_then_a_short_summary(tmp_path):
     for name in ("sac-s0", "smerl-s0"):  # stage 1 and stage 2, each with its run's lines
         assert any(re.match(rf"^  {name}  \d+/200 env steps \(\d+%\)", ln) for ln in err), name
     stage = [i for i, ln in enumerate(err) if ln.startswith("== 3/5 evaluate")][0]
-    assert any(re.match(r"^  smerl-s0 barrier_(plus|minus)  +\d+/\d+ levels", ln)
+    assert any(re.match(r"^  smerl-s0 barrier_plus  +\d+/\d+ levels", ln)
                for ln in err[stage:])
     # the end: the level-means of the report's aggregate JSONs, where things are, not report.md
     out = proc.stdout
@@ -258,10 +258,10 @@ def test_reproduce_prints_progress_then_a_short_summary(tmp_path):
     assert "# SMERL report" not in out and "| level |" not in out and len(out) < len(report_md)
     lines = out.splitlines()
     header = lines.index(next(ln for ln in lines if ln.startswith("method ")))
-    assert lines[header].split()[:4] == ["method", "seeds", "barrier_plus", "barrier_minus"]
+    assert lines[header].split()[:3] == ["method", "seeds", "barrier_plus"]
     smerl = lines[header + 1]
     assert smerl.startswith("SMERL ")
-    for c in ("barrier_plus", "barrier_minus"):
+    for c in ("barrier_plus",):
         agg = json.load(open(root / "report" / f"aggregate_nav2d_{c}.json"))
         (group,) = agg["groups"]
         assert f"{group['level_mean']['mean']:.1f}" in smerl.split()
@@ -269,3 +269,72 @@ def test_reproduce_prints_progress_then_a_short_summary(tmp_path):
     assert f"figures:     {root / 'report'}/" in out
     assert f"rerun {root / 'smerl-s0' / 'recordings' / 'train.rrd'}" in out
     assert "R_SAC = " in out
+
+
+def _fake_run(root, method, seed, conditions):
+    """A finished-looking run directory with eval files: level-mean ``base + seed`` and the
+    goal reached (31 steps) up to level ``reach`` (100 steps, the time limit, beyond it)."""
+    base, reach = {"smerl": (-10.0, 0.2), "sac": (-150.0, -0.1), "sac_diayn": (-11.0, 0.3)}[
+        method]
+    d = root / f"{method}-s{seed}"
+    (d / "eval").mkdir(parents=True)
+    (d / "config.json").write_text(json.dumps({"method": method, "seed": seed}))
+    levels = [-0.2, -0.1, 0.0, 0.1, 0.2, 0.3]
+    for c in conditions:
+        per_level = [{"level": lv, "reported_return": base + seed,
+                      "report_lengths": [31 if lv <= reach else 100] * 5} for lv in levels]
+        (d / "eval" / f"{c}.json").write_text(json.dumps({"per_level": per_level}))
+    return str(d)
+
+
+def test_the_end_summary_gives_every_seed_and_only_claims_what_holds_on_every_seed(tmp_path):
+    from launchers import reproduce
+
+    conditions = ["barrier_plus", "barrier_minus"]
+    dirs = [_fake_run(tmp_path, m, s, conditions)
+            for m in ("sac", "sac_diayn", "smerl") for s in (0, 1, 2)]
+    text = reproduce.seed_claims(dirs, "nav2d", conditions)
+    lines = text.splitlines()
+    assert lines[0] == ("every seed: level-mean reported return (passes every level up to D)")
+    assert "    smerl      s0 -10.0 (D 0.2), s1 -9.0 (D 0.2), s2 -8.0 (D 0.2)" in lines
+    assert "    sac        s0 -150.0 (D -0.1), s1 -149.0 (D -0.1), s2 -148.0 (D -0.1)" in lines
+    # SMERL -10..-8 against SAC -150..-148: separated; against SAC+DIAYN -11..-9: overlapping
+    assert ("  barrier_plus   sac        level-mean higher on every seed; passes further on "
+            "every seed") in lines
+    assert ("  barrier_minus  sac_diayn  level-mean seeds overlap; passes less far on every "
+            "seed") in lines
+    assert "no claim across seeds" not in text
+    one = reproduce.seed_claims(dirs[::3], "nav2d", conditions)  # one seed per method
+    assert "(1 seed(s): no claim across seeds can be made)" in one
+
+
+def test_the_demo_preset_trains_every_method_on_three_seeds_as_populations(tmp_path,
+                                                                            monkeypatch):
+    from launchers import reproduce, runs, sweep
+
+    plan = reproduce.plan("nav2d", "demo")
+    assert plan["seeds"] == (0, 1, 2) and plan["population_size"] == 15
+    assert reproduce.plan("nav2d", "paper")["population_size"] is None
+    seen = []
+
+    def grid(run_list, root, backend, **kw):  # records each stage's runs and trainer
+        seen.append((sorted(os.path.basename(r.workdir) for r in run_list),
+                     kw.get("population_size")))
+        if len(seen) == 2:
+            raise KeyboardInterrupt  # (stage 2 seen: stop there)
+        return {"runs": []}
+
+    record = {"r_sac": -7.5, "episodes": 20, "stochastic_median": -7.5, "stochastic_std": 0.1,
+              "deterministic_return": -7.0, "threshold": -8.0}
+    monkeypatch.setattr(sweep, "run_grid", grid)
+    monkeypatch.setattr(runs, "read_final", lambda workdir: {})
+    monkeypatch.setattr(runs, "r_sac_record", lambda *a: record)
+    for size, expected in ((reproduce.PRESET, 15), (None, None), (4, 4)):
+        seen.clear()
+        with pytest.raises((KeyboardInterrupt, SystemExit)):
+            reproduce.reproduce("nav2d", preset="demo", root=str(tmp_path / str(size)),
+                                population_size=size, parallel=1, progress_every=0)
+        assert seen[0] == (["sac-s0"], None)  # stage 1: SAC seed 0 alone
+        names, trainer = seen[1]
+        assert trainer == expected
+        assert names == sorted(f"{m}-s{s}" for m in plan["methods"] for s in (0, 1, 2))

@@ -135,8 +135,8 @@ def test_an_action_applies_to_one_step_and_reset_clears_it():
 
 
 def test_attach_equals_the_load_option():
-    a = tasks.load("hopper_velocity", seed=2, adversary=3.9)
-    b = tasks.load("hopper_velocity", seed=2)
+    a = tasks.load("hopper_velocity", seed=2, adversary=3.9, robot="dm")  # (4 actuators)
+    b = tasks.load("hopper_velocity", seed=2, robot="dm")
     tasks.attach_adversary(b, 3.9)
     rng = np.random.default_rng(1)
     _same_timestep(a.reset(), b.reset())

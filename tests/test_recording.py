@@ -137,7 +137,7 @@ def test_2d_view_has_world_y_up_and_the_point_at_its_radius(tmp_path):
 
 
 def test_3d_views_track_the_torso(tmp_path):
-    _, rollouts, path = record(tmp_path, "cheetah_goal")
+    _, rollouts, path = record(tmp_path, "cheetah_goal", robot="dm")  # (moves > 0.1 m here)
     eyes = {row[0]: i for i, row in enumerate(
         blueprint_rows(path, "EyeControls3D:tracking_entity"))}
     targets = blueprint_rows(path, "EyeControls3D:look_target")

@@ -21,6 +21,19 @@ from tasks import perturbations  # noqa: E402
 LOCOMOTION = ("cheetah_goal", "walker_velocity", "hopper_velocity")
 
 
+def load(name, **kw):
+    """``tasks.load`` on the dm robots, which this file tests against dm_control.suite (the
+    default robot of the locomotion tasks is Gym's: tests/test_gym_robots.py)."""
+    if name in LOCOMOTION:
+        kw.setdefault("robot", "dm")
+    return tasks.load(name, **kw)
+
+
+def levels(name, perturbation, robot="dm"):
+    """``tasks.levels`` on the dm robots (see ``load``)."""
+    return tasks.levels(name, perturbation, robot if name in LOCOMOTION else None)
+
+
 def rootx(env):
     robot = env.task.robot
     return int(env.physics.bind(robot.joint(robot.spec.root_x)).dofadr)
@@ -36,23 +49,26 @@ def test_registry_names_and_level_grids():
     assert tasks.PERTURBATIONS["nav2d"] == ("barrier", "wall")
     for name in LOCOMOTION:
         assert tasks.PERTURBATIONS[name] == ("obstacle", "force", "motor")
-    g = tasks.levels("cheetah_goal", "obstacle")
+    g = levels("cheetah_goal", "obstacle")
     assert len(g) == 12 and g[0] == 0.0 and g[-1] == 0.55
-    g = tasks.levels("walker_velocity", "obstacle")
+    g = levels("walker_velocity", "obstacle")
     assert len(g) == 24 and g[0] == 0.0 and g[-1] == 0.575
     # the hopper's: the paper's grid times the dm/Gym size ratio (test_hopper_obstacle_grid_...)
-    np.testing.assert_allclose(tasks.levels("hopper_velocity", "obstacle"),
+    np.testing.assert_allclose(levels("hopper_velocity", "obstacle"),
                                0.697 * np.arange(24) * 0.025, atol=1e-6)
+    # without a robot: the task's default robot, the preset's (Gym's: the paper's heights)
+    np.testing.assert_allclose(tasks.levels("hopper_velocity", "obstacle"),
+                               np.arange(24) * 0.025, atol=1e-9)
     for name in ("walker_velocity", "hopper_velocity"):
-        np.testing.assert_array_equal(tasks.levels(name, "force"), np.arange(10, 191, 10))
-    np.testing.assert_array_equal(tasks.levels("cheetah_goal", "force"),
+        np.testing.assert_array_equal(levels(name, "force"), np.arange(10, 191, 10))
+    np.testing.assert_array_equal(levels("cheetah_goal", "force"),
                                   np.arange(100, 1901, 100))
     for name in LOCOMOTION:
-        np.testing.assert_array_equal(tasks.levels(name, "motor"), np.arange(10, 101, 10))
-    g = tasks.levels("nav2d", "wall")
+        np.testing.assert_array_equal(levels(name, "motor"), np.arange(10, 101, 10))
+    g = levels("nav2d", "wall")
     assert g[0] == 0.0 and g[-1] == 3.0
     g[0] = 99  # a copy: the registry's grid is not modified
-    assert tasks.levels("nav2d", "wall")[0] == 0.0
+    assert levels("nav2d", "wall")[0] == 0.0
 
 
 @pytest.mark.parametrize("kwargs, match", [
@@ -77,23 +93,23 @@ def test_registry_names_and_level_grids():
 def test_load_errors_name_valid_choices(kwargs, match):
     name = kwargs.pop("name")
     with pytest.raises(ValueError, match=match):
-        tasks.load(name, **kwargs)
+        load(name, **kwargs)
 
 
 def test_options_and_force_scale_override():
     assert tasks.options("nav2d") == {"backend": "fast"}
-    assert tasks.options("cheetah_goal", "force") == {"backend": "fast", "robot": "dm",
+    assert tasks.options("cheetah_goal", "force") == {"backend": "fast", "robot": "gym",
                                                        "mode": "pulse", "scale": None}
     assert tasks.options("nav2d", "wall") == {"backend": "fast", "layout": "center"}
-    env = tasks.load("walker_velocity", perturbation="force", level=100, scale=1.0, seed=0)
+    env = load("walker_velocity", perturbation="force", level=100, scale=1.0, seed=0)
     assert env.perturbation.force == -100.0 and env.perturbation.describe()["scale"] == 1.0
 
 
 def test_levels_errors():
     with pytest.raises(ValueError, match="valid tasks"):
-        tasks.levels("ant", "force")
+        levels("ant", "force")
     with pytest.raises(ValueError, match="valid perturbations: obstacle, force, motor"):
-        tasks.levels("hopper_velocity", "wall")
+        levels("hopper_velocity", "wall")
 
 
 def test_specs_own_the_task_facts():
@@ -103,9 +119,9 @@ def test_specs_own_the_task_facts():
     for name in tasks.TASKS:
         spec = tasks.spec(name)
         assert spec.name == name and spec.perturbations == tasks.PERTURBATIONS[name]
-        assert tasks.load(name).max_episode_steps == spec.episode_steps
+        assert load(name).max_episode_steps == spec.episode_steps
         for kind in spec.robot_kinds:
-            env = tasks.load(name, **({"robot": kind} if spec.robot_option else {}))
+            env = load(name, **({"robot": kind} if spec.robot_option else {}))
             assert env.task.robot.spec is spec.robot(kind) and env.task.spec is spec
     nav2d = tasks.spec("nav2d")
     assert nav2d.planar and nav2d.extent == (-1.0, 4.5, -1.0, 4.5)
@@ -148,7 +164,7 @@ def test_a_missing_fact_is_refused_when_the_spec_is_built():
 
 @pytest.mark.parametrize("backend", tasks.BACKENDS)
 def test_bad_actions_raise_before_physics_steps(backend):
-    env = tasks.load("walker_velocity", seed=0, backend=backend)
+    env = load("walker_velocity", seed=0, backend=backend)
     env.reset()
     env.step(np.zeros(6))
     before = env.get_state()
@@ -175,7 +191,7 @@ def test_bad_actions_raise_before_physics_steps(backend):
     ("hopper_velocity", "hopper", "hop", 1e-9),
 ])
 def test_physics_parity_with_suite(name, domain, suite_task, tol):
-    env = tasks.load(name, seed=0)
+    env = load(name, seed=0)
     env.reset()
     physics = env.physics
     robot = env.task.robot
@@ -214,7 +230,7 @@ def test_physics_parity_with_suite(name, domain, suite_task, tol):
 ])
 @pytest.mark.parametrize("backend", tasks.BACKENDS)
 def test_timesteps_and_extra_attributes(name, control_dt, physics_dt, substeps, steps, backend):
-    env = tasks.load(name, seed=0, backend=backend)
+    env = load(name, seed=0, backend=backend)
     assert env.task_name == name
     assert isinstance(env.control_timestep, float) and env.control_timestep == control_dt
     assert env.control_timestep() == control_dt  # composer's method form still works
@@ -233,7 +249,7 @@ def test_timesteps_and_extra_attributes(name, control_dt, physics_dt, substeps, 
     ("hopper_velocity", {"hopper/qpos": (6,), "hopper/qvel": (7,)}),
 ])
 def test_observations_are_1d_float64_without_root_x(name, shapes):
-    env = tasks.load(name, seed=0)
+    env = load(name, seed=0)
     spec = env.observation_spec()
     assert {k: v.shape for k, v in spec.items()} == shapes
     ts = env.reset()
@@ -256,7 +272,7 @@ def test_observations_are_1d_float64_without_root_x(name, shapes):
 
 
 def test_walker_and_hopper_velocities_are_clipped_at_10():
-    env = tasks.load("walker_velocity", seed=0)
+    env = load("walker_velocity", seed=0)
     env.reset()
     env.physics.data.qvel[3] = 25.0
     env.physics.data.qvel[4] = -30.0
@@ -265,7 +281,7 @@ def test_walker_and_hopper_velocities_are_clipped_at_10():
 
 
 def test_nav2d_displacement_per_step_is_the_action():
-    env = tasks.load("nav2d", seed=0)
+    env = load("nav2d", seed=0)
     ts = env.reset()
     rng = np.random.RandomState(0)
     worst = 0.0
@@ -306,7 +322,7 @@ def check_against_specs(env, ts):
 @pytest.mark.parametrize("name", tasks.TASKS)
 @pytest.mark.parametrize("backend", tasks.BACKENDS)
 def test_dm_env_semantics_random_actions(name, backend):
-    env = tasks.load(name, seed=0, backend=backend)
+    env = load(name, seed=0, backend=backend)
     ts = env.reset()
     check_against_specs(env, ts)
     prev = ts
@@ -333,7 +349,7 @@ def test_dm_env_semantics_random_actions(name, backend):
 
 @pytest.mark.parametrize("name, steps", [("cheetah_goal", 500), ("nav2d", 100)])
 def test_time_limit_is_exactly_n_steps_with_discount_1(name, steps):
-    env = tasks.load(name, seed=0)
+    env = load(name, seed=0)
     env.reset()
     zero = np.zeros(env.action_spec().shape)
     for i in range(1, steps + 1):
@@ -346,14 +362,14 @@ def test_time_limit_is_exactly_n_steps_with_discount_1(name, steps):
 
 def test_true_terminations_have_discount_0():
     # walker: falls under zero control (torso below 0.8 m)
-    env = tasks.load("walker_velocity", seed=0)
+    env = load("walker_velocity", seed=0)
     ts = env.reset()
     while not ts.last():
         ts = env.step(np.zeros(6))
     assert env.measurements()["step"] < 200 and ts.discount == 0.0
     assert env.physics.named.data.xpos["walker/torso", "z"] < 0.8
     # cheetah: pushed into the goal region |x - 3| < 0.5
-    env = tasks.load("cheetah_goal", seed=0)
+    env = load("cheetah_goal", seed=0)
     ts = env.reset()
     while not ts.last():
         env.physics.data.qfrc_applied[rootx(env)] = 150.0
@@ -362,7 +378,7 @@ def test_true_terminations_have_discount_0():
     assert m["step"] < 500 and ts.discount == 0.0 and abs(m["x"] - 3.0) < 0.5
     assert ts.reward == pytest.approx(-abs(m["x"] - 3.0), abs=0)
     # nav2d: a straight-line controller reaches the goal in 4 steps
-    env = tasks.load("nav2d", seed=0)
+    env = load("nav2d", seed=0)
     ts = env.reset()
     while not ts.last():
         ts = env.step(np.clip(env.task.goal - ts.observation["point/position"], -1, 1))
@@ -372,14 +388,14 @@ def test_true_terminations_have_discount_0():
 
 def test_healthy_thresholds_on_dm_models():
     for name in ("walker_velocity", "hopper_velocity"):
-        env = tasks.load(name, seed=0)
+        env = load(name, seed=0)
         env.reset()
         assert env.task.healthy()  # standing at reset
         env.physics.data.ctrl[:] = 0.0
         env.physics.step(int(round(3.0 / env.physics.timestep())))  # 3 s: lying on the floor
         assert not env.task.healthy()
     # hopper: the official state bound (finite, |qpos[2:]|, |qvel| < 100)
-    env = tasks.load("hopper_velocity", seed=0)
+    env = load("hopper_velocity", seed=0)
     env.reset()
     qvel = env.physics.data.qvel
     for value, healthy in ((99.0, True), (101.0, False), (np.nan, False), (-np.inf, False)):
@@ -388,7 +404,7 @@ def test_healthy_thresholds_on_dm_models():
 
 
 def test_velocity_reward_and_measurements():
-    env = tasks.load("walker_velocity", perturbation="motor", level=10, seed=0)
+    env = load("walker_velocity", perturbation="motor", level=10, seed=0)
     env.reset()
     m = env.measurements()
     assert m["step"] == 0 and m["x_velocity"] == 0.0 and m["body_xyz"].shape == (3,)
@@ -412,7 +428,7 @@ def test_same_seed_same_episode(name):
     actions = None
     runs = []
     for seed in (7, 7, 8):
-        env = tasks.load(name, seed=seed)
+        env = load(name, seed=seed)
         if actions is None:
             actions = random_actions(env, 120)
         runs.append(rollout(env, actions))
@@ -451,7 +467,7 @@ BACKEND_CASES = [
 def test_fast_backend_equals_composer_backend(name, perturbation, level, opts):
     runs = []
     for backend in ("fast", "composer"):
-        env = tasks.load(name, perturbation=perturbation, level=level, seed=5, backend=backend,
+        env = load(name, perturbation=perturbation, level=level, seed=5, backend=backend,
                          **opts)
         assert env.backend == backend
         if backend == "fast":
@@ -471,7 +487,7 @@ def test_fast_backend_equals_composer_backend(name, perturbation, level, opts):
 def test_fast_backend_runs_substep_hooks_like_composer():
     runs = []
     for backend in ("fast", "composer"):
-        env = tasks.load("cheetah_goal", seed=1, backend=backend)
+        env = load("cheetah_goal", seed=1, backend=backend)
         calls = []
 
         def kick(physics, action, random_state, calls=calls):
@@ -495,7 +511,7 @@ def test_fast_backend_runs_substep_hooks_like_composer():
 @pytest.mark.parametrize("backend", tasks.BACKENDS)
 def test_get_state_set_state_continues_bit_identically(name, perturbation, level, opts, backend):
     def make(seed):
-        return tasks.load(name, perturbation=perturbation, level=level, seed=seed,
+        return load(name, perturbation=perturbation, level=level, seed=seed,
                           backend=backend, **opts)
 
     env = make(3)
@@ -516,13 +532,13 @@ def test_get_state_set_state_continues_bit_identically(name, perturbation, level
 
 
 def test_set_state_rejects_a_foreign_state():
-    state = tasks.load("cheetah_goal", seed=0).get_state()
+    state = load("cheetah_goal", seed=0).get_state()
     with pytest.raises(ValueError, match="does not fit"):
-        tasks.load("walker_velocity", seed=0).set_state(state)
+        load("walker_velocity", seed=0).set_state(state)
 
 
 def test_physics_is_compiled_once():
-    env = tasks.load("cheetah_goal", perturbation="obstacle", level=0.2, seed=0)
+    env = load("cheetah_goal", perturbation="obstacle", level=0.2, seed=0)
     physics = env.physics
     ptr = physics.data.ptr
     zero = np.zeros(6)
@@ -540,14 +556,14 @@ def test_physics_is_compiled_once():
 @pytest.mark.parametrize("name, level", [("cheetah_goal", 1000.0), ("walker_velocity", 100.0),
                                          ("hopper_velocity", 50.0)])
 def test_force_window_pulse_and_sustained(name, level):
-    base = tasks.load(name, seed=0)
+    base = load(name, seed=0)
     actions = random_actions(base, 40, seed=1) * 0.1
     ref = rollout(base, actions)
     key = list(ref[0].observation)[0]
     cal = tasks.spec(name).robot("dm").force
     runs = {}
     for mode in ("pulse", "sustained"):
-        env = tasks.load(name, perturbation="force", level=level, mode=mode, seed=0)
+        env = load(name, perturbation="force", level=level, mode=mode, seed=0)
         hook = env.perturbation
         assert hook.force == cal.sign * cal.scale * level
         assert hook.joint_name == f"{env.task.robot.spec.name}/{cal.joint}"
@@ -575,7 +591,7 @@ def test_force_window_pulse_and_sustained(name, level):
 
 
 def test_force_joints_are_named_not_indexed():
-    env = tasks.load("hopper_velocity", perturbation="force", level=10, seed=0)
+    env = load("hopper_velocity", perturbation="force", level=10, seed=0)
     d = env.perturbation.describe()
     assert d["joint"] == "hopper/knee" and d["dof"] == 5  # dm hopper dof 4 is the hip
     json.dumps(d)
@@ -584,7 +600,7 @@ def test_force_joints_are_named_not_indexed():
 @pytest.mark.parametrize("name, level", [("cheetah_goal", 20.0), ("walker_velocity", 10.0),
                                          ("hopper_velocity", 30.0)])
 def test_motor_failure_zeroes_exactly_those_ctrl_entries_in_window(name, level):
-    env = tasks.load(name, perturbation="motor", level=level, seed=0)
+    env = load(name, perturbation="motor", level=level, seed=0)
     idx = tasks.spec(name).robot("dm").motor_failure
     names = env.action_spec().name.split("\t")
     index = env.perturbation.actuator_indices
@@ -615,7 +631,7 @@ def test_motor_failure_zeroes_exactly_those_ctrl_entries_in_window(name, level):
 def test_obstacle_h0_is_identical_to_no_obstacle(name):
     runs = []
     for perturbation in (None, "obstacle"):
-        env = tasks.load(name, perturbation=perturbation, level=0.0, seed=2)
+        env = load(name, perturbation=perturbation, level=0.0, seed=2)
         runs.append(rollout(env, random_actions(env, 150, seed=2)))
     assert_same_timesteps(*runs)
     d = env.perturbation.describe()
@@ -644,9 +660,9 @@ def _pushed_max_x(env, force, seconds):
 @pytest.mark.parametrize("name, force", [("cheetah_goal", 150.0), ("walker_velocity", 300.0),
                                          ("hopper_velocity", 150.0)])
 def test_tall_obstacle_blocks_a_scripted_push(name, force):
-    top = float(tasks.levels(name, "obstacle")[-1])
-    free = _pushed_max_x(tasks.load(name, seed=0), force, 2.0)
-    blocked = _pushed_max_x(tasks.load(name, perturbation="obstacle", level=top, seed=0),
+    top = float(levels(name, "obstacle")[-1])
+    free = _pushed_max_x(load(name, seed=0), force, 2.0)
+    blocked = _pushed_max_x(load(name, perturbation="obstacle", level=top, seed=0),
                             force, 2.0)
     wall_x = tasks.spec(name).obstacle.x
     assert free > wall_x + 3.0
@@ -666,7 +682,7 @@ def test_obstacle_grid_top_relative_to_hip_height_matches_the_papers():
         sizes = calibration.robot_sizes(name)
         dm_hip, gym_hip = sizes["dm"]["hip_height"], sizes["gym"]["hip_height"]
         scale = tasks.spec(name).obstacle.size_scale["dm"]
-        top = float(tasks.levels(name, "obstacle")[-1])
+        top = float(levels(name, "obstacle")[-1])
         assert top == pytest.approx(scale * paper_top[name], abs=1e-6)
         tolerance = 0.002 if name == "hopper_velocity" else 0.015  # walker: 1.000 vs 1.010 m
         assert top / dm_hip == pytest.approx(paper_top[name] / gym_hip, rel=tolerance)
@@ -680,7 +696,7 @@ def test_obstacle_grid_top_relative_to_hip_height_matches_the_papers():
 
 
 def test_obstacle_height_is_moved_without_recompiling():
-    envs = {h: tasks.load("cheetah_goal", perturbation="obstacle", level=h, seed=0)
+    envs = {h: load("cheetah_goal", perturbation="obstacle", level=h, seed=0)
             for h in (0.0, 0.25, 0.55)}
     models = {h: e.physics.model for h, e in envs.items()}
     gid = {h: int(e.physics.bind(e.perturbation.prop.geom).element_id) for h, e in envs.items()}
@@ -713,12 +729,12 @@ def _straight_line(env, waypoints=()):
 
 @pytest.mark.parametrize("layout", tasks.WALL_LAYOUTS)
 def test_walls_block_a_straight_line_controller(layout):
-    steps, ts = _straight_line(tasks.load("nav2d", seed=0))
+    steps, ts = _straight_line(load("nav2d", seed=0))
     assert steps == 4 and ts.discount == 0.0  # no wall: straight to the goal
-    steps, ts = _straight_line(tasks.load("nav2d", perturbation="wall", level=0.0,
+    steps, ts = _straight_line(load("nav2d", perturbation="wall", level=0.0,
                                           layout=layout, seed=0))
     assert steps == 4  # level 0 = no wall
-    env = tasks.load("nav2d", perturbation="wall", level=2.0, layout=layout, seed=0)
+    env = load("nav2d", perturbation="wall", level=2.0, layout=layout, seed=0)
     steps, ts = _straight_line(env)
     assert steps == 100 and ts.discount == 1.0  # blocked until the time limit
     p = ts.observation["point/position"]
@@ -732,7 +748,7 @@ def test_walls_block_a_straight_line_controller(layout):
 
 
 def test_a_detour_gets_round_a_short_wall():
-    env = tasks.load("nav2d", perturbation="wall", level=1.0, layout="offset", seed=0)
+    env = load("nav2d", perturbation="wall", level=1.0, layout="offset", seed=0)
     # the offset wall spans w in [-0.5, 1.5] around the midpoint: go round its -w end
     m = (env.task.start + env.task.goal) / 2
     w = np.array([1.0, -1.0]) / np.sqrt(2)
@@ -757,11 +773,11 @@ def test_wall_layout_geometry():
 
 
 def test_perturbation_hooks_describe_and_window():
-    env = tasks.load("cheetah_goal", perturbation="motor", level=50, seed=0)
+    env = load("cheetah_goal", perturbation="motor", level=50, seed=0)
     d = env.perturbation.describe()
     assert d["window"] == [10, 60] and d["actuators"] == ["bthigh", "bshin", "fshin", "ffoot"]
     json.dumps(d)
-    env = tasks.load("walker_velocity", perturbation="force", level=50, mode="sustained", seed=0)
+    env = load("walker_velocity", perturbation="force", level=50, mode="sustained", seed=0)
     d = env.perturbation.describe()
     assert d["window"] == [10, None] and d["force"] == pytest.approx(-30.0)
     assert d["mode"] == "sustained" and env.perturbation.level == 50.0
@@ -771,10 +787,26 @@ def test_perturbation_hooks_describe_and_window():
 
 def test_dm_env_step_after_last_starts_new_episode_on_both_backends():
     for backend in tasks.BACKENDS:
-        env = tasks.load("nav2d", seed=0, backend=backend)
+        env = load("nav2d", seed=0, backend=backend)
         ts = env.reset()
         while not ts.last():
             ts = env.step(np.clip(env.task.goal - ts.observation["point/position"], -1, 1))
         ts = env.step(np.zeros(2))
         assert ts.step_type == dm_env.StepType.FIRST
         np.testing.assert_array_equal(ts.observation["point/position"], [0.0, 0.0])
+
+
+def test_the_default_robot_is_the_one_the_paper_preset_trains_on():
+    """A library user gets the robot the committed results are on: the preset's."""
+    from launchers import configs
+
+    for name in tasks.TASKS:
+        spec = tasks.spec(name)
+        preset = configs.PROTOCOLS[name].robot
+        assert spec.default_robot == preset, name
+        if spec.robot_option:
+            assert tasks.options(name)["robot"] == preset
+            envs = [tasks.load(name, seed=0), tasks.load(name, seed=0, robot=preset),
+                    load(name, seed=0)]  # the default, the preset's, dm's
+            mass, want, other = (float(e.physics.model.body_mass.sum()) for e in envs)
+            assert mass == want != other, name

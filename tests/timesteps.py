@@ -23,3 +23,15 @@ def assert_same_timesteps(a, b):
         assert list(x.observation) == list(y.observation), i
         for k in x.observation:
             assert np.array_equal(x.observation[k], y.observation[k]), (i, k)
+
+
+def hash_step(h, env, ts) -> None:
+    """Feeds a timestep (type, observation, reward, discount) and the physics state after it
+    (qpos, qvel) into the hash ``h``: two runs hash alike only if they agree bit for bit."""
+    h.update(np.int64(ts.step_type).tobytes())
+    for v in ts.observation.values():
+        h.update(np.asarray(v, np.float64).tobytes())
+    h.update(np.float64(ts.reward if ts.reward is not None else np.nan).tobytes())
+    h.update(np.float64(ts.discount if ts.discount is not None else np.nan).tobytes())
+    h.update(np.asarray(env.physics.data.qpos).tobytes())
+    h.update(np.asarray(env.physics.data.qvel).tobytes())
