@@ -19,7 +19,7 @@ $(STAMP): requirements.lock setup.py
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
 	@touch $@
 
-## make demo: set up, then run the whole SMERL protocol on nav2d at a small budget (~10 min)
+## make demo: set up, then run the whole SMERL protocol on nav2d, 3 seeds at a small budget (~7 min on 2 cores, install included)
 demo: $(STAMP)
 	$(PY) -m launchers.reproduce --task=nav2d --preset=demo --root=runs/demo
 
