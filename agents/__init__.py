@@ -1,6 +1,8 @@
-"""The agent family: latent-conditioned SAC serving SAC, SAC-K, DIAYN, SAC+DIAYN and SMERL.
+"""The agent family: the one latent-conditioned SAC learner serving SAC, SAC-K, DIAYN,
+SAC+DIAYN, SMERL and the methods beyond them, each a Diversity and a Constraint passed in.
 
-A method is a configuration of the one agent class (see agents/config.py and docs/agents.md)::
+A method is a configuration of the one agent class naming its two parts (agents/config.py,
+agents/parts.py, docs/agents.md)::
 
     config = agents.method_config("smerl", r_sac=-7.0, **agents.PAPER_NAV2D)
     agent = agents.DiversityAgent(env.observation_spec(), env.action_spec(), config, seed=0)
@@ -16,6 +18,7 @@ Either agent is built from a run config by the one factory, ``agents.make_agent(
 (agents/factory.py), which asks the method's family (``agents.family``), never its name.
 """
 
+from agents import domino, parts  # noqa: F401 (domino registers its parts in parts' tables)
 from agents.config import METHODS, PAPER_NAV2D, DiversityConfig, method_config
 from agents.diversity import STAT_KEYS, DiversityAgent, LatentPolicy
 from agents.factory import (

@@ -1,21 +1,30 @@
 """DiversityConfig: every hyper-parameter of the diversity agent family, and the method presets.
 
 Defaults are the paper's continuous-control values (appendix Table 3); ``PAPER_NAV2D`` holds the
-2D-navigation overrides (Table 2). A method (``METHODS``) is a preset of four fields:
+2D-navigation overrides (Table 2). A method (``METHODS``) is a preset of four fields, and
+names one Diversity and one Constraint of agents/parts.py (``parts.parts_for``):
 
-| method    | K | task_weight | alpha | gate | reward used by SAC                   |
-|-----------|---|-------------|-------|------|--------------------------------------|
-| sac       | 1 | 1           | 0     | off  | r                                    |
-| sac_k     | 5 | 1           | 0     | off  | r  (discriminator trained, unused)   |
-| diayn     | 5 | 0           | 1     | off  | log q(z|s') - log p(z)               |
-| sac_diayn | 5 | 1           | 0.5   | off  | r + 0.5 (log q(z|s') - log p(z))     |
-| smerl     | 5 | 1           | 10    | on   | r + 1[R >= thr] 10 (log q - log p)   |
-| smerl_lagrange | 5 | 1      | 10    | λ_z  | r + 10 / (1 + λ_z) (log q - log p)   |
+| method         | K | task_weight | alpha | gate | Diversity          | Constraint       |
+|----------------|---|-------------|-------|------|--------------------|------------------|
+| sac            | 1 | 1           | 0     | off  | discriminator      | Never            |
+| sac_k          | 5 | 1           | 0     | off  | discriminator      | Never            |
+| diayn          | 5 | 0           | 1     | off  | discriminator      | Always           |
+| sac_diayn      | 5 | 1           | 0.5   | off  | discriminator      | Always           |
+| smerl          | 5 | 1           | 10    | on   | discriminator      | ReturnGate       |
+| smerl_lagrange | 5 | 1           | 10    | λ_z  | discriminator      | LagrangianGate   |
+| domino         | 5 | 1           | 1     | μ_z  | successor features | MixingConstraint |
+
+The reward SAC uses: r (SAC; SAC-K: its discriminator trained, unused), log q(z|s') - log p(z)
+(DIAYN), r + 0.5 (log q - log p) (SAC+DIAYN), r + 1[R >= thr] 10 (log q - log p) (SMERL),
+r + 10 / (1 + λ_z) (log q - log p) (SMERL-Lagrange), σ(μ_z) r + (1 - σ(μ_z)) (φ(s') - ψ̄) ·
+(ψ_z - ψ_j*) (DOMiNO).
 
 (R: the transition's episode's own final task return; thr = r_sac - eps_fraction |r_sac|;
-λ_z >= 0: latent z's Lagrange multiplier on R_z >= thr, by dual ascent, docs/beyond_smerl.md.)
+λ_z >= 0: latent z's Lagrange multiplier on R_z >= thr, by dual ascent, docs/beyond_smerl.md;
+DOMiNO's μ_z and successor features ψ: agents/domino.py.)
 The options beyond the paper (``lagrange``, ``latent_temperature``, ``online_r_star``) combine
-with any gated preset.
+with the gated discriminator presets (``online_r_star``: the OnlineRStar constraint around the
+gate).
 """
 
 from __future__ import annotations
@@ -38,6 +47,10 @@ _PRESETS: dict[str, dict[str, Any]] = {
     # (docs/beyond_smerl.md)
     "smerl_lagrange": dict(num_latents=5, task_weight=1.0, alpha=10.0, gate=True,
                            lagrange=True),
+    # DOMiNO: successor-feature diversity, each latent's task and diversity rewards mixed by
+    # a sigmoid Lagrange multiplier on R_z >= threshold (agents/domino.py)
+    "domino": dict(num_latents=5, task_weight=1.0, alpha=1.0, gate=True,
+                   intrinsic="successor_features", constraint="mixing"),
 }
 METHODS = tuple(_PRESETS)  # the methods of this agent family: its presets, in table order
 
@@ -66,6 +79,11 @@ class DiversityConfig:
     latent_temperature: bool = False  # one learned entropy coefficient per latent
     online_r_star: bool = False     # R*: latent 0's own running return (latent 0: task only)
     r_star_window: int = 10         # latent-0 episodes R* averages
+    # --- the two parts (agents/parts.py): what the intrinsic reward is, and, for a gated
+    #     method, which constraint decides who gets it ("gate": SMERL's, with the options above)
+    intrinsic: str = "discriminator"  # the Diversity: agents/parts.py DIVERSITIES
+    constraint: str = "gate"          # the gated Constraint: agents/parts.py CONSTRAINTS
+    sf_rate: float = 0.1            # successor_features: moving-average rate of the features
     # --- SAC --------------------------------------------------------------------------------
     hidden_sizes: tuple[int, ...] = (256, 256)
     discriminator_hidden_sizes: tuple[int, ...] | None = None  # None: same as hidden_sizes
@@ -113,6 +131,7 @@ class DiversityConfig:
             "dual_lr": self.dual_lr > 0,
             "dual_window": self.dual_window >= 1,
             "r_star_window": self.r_star_window >= 1,
+            "sf_rate": 0.0 < self.sf_rate <= 1.0,
             "alpha": self.alpha >= 0,
             "task_weight": self.task_weight >= 0,
             "updates_per_step": self.updates_per_step >= 1,
@@ -134,6 +153,18 @@ class DiversityConfig:
         if (self.lagrange or self.online_r_star) and not self.gate:
             raise ValueError("lagrange and online_r_star constrain a latent's return: they "
                              "need gate=True (a gated preset such as smerl)")
+        from agents import parts  # (the parts' registry: agents/__init__.py fills it)
+
+        for name, known in (("intrinsic", parts.DIVERSITIES), ("constraint", parts.CONSTRAINTS)):
+            if getattr(self, name) not in known:
+                raise ValueError(f"unknown {name} {getattr(self, name)!r}; valid: "
+                                 + ", ".join(known))
+        if self.constraint != "gate" and (self.lagrange or self.online_r_star):
+            raise ValueError("lagrange and online_r_star are options of the gate constraint; "
+                             f"the {self.constraint!r} constraint has its own")
+        if self.intrinsic != "discriminator" and self.num_latents < 2:
+            raise ValueError(f"the {self.intrinsic!r} intrinsic reward needs num_latents >= 2 "
+                             "(it is between latents)")
         if self.online_r_star and self.num_latents < 2:
             raise ValueError("online_r_star needs num_latents >= 2 (latent 0 measures R*)")
         if not (self.device == "auto" or self.device == "cpu" or self.device.startswith("cuda")):
@@ -186,7 +217,7 @@ _INTS = ("num_latents", "batch_size", "updates_per_step", "learning_starts", "ma
          "buffer_episodes", "num_threads", "dual_window", "r_star_window")
 _OPTIONAL_INTS = ("buffer_size",)
 _FLOATS = ("task_weight", "alpha", "eps_fraction", "learning_rate", "gamma", "tau",
-           "init_temperature", "log_std_min", "log_std_max", "dual_lr")
+           "init_temperature", "log_std_min", "log_std_max", "dual_lr", "sf_rate")
 _OPTIONAL_FLOATS = ("threshold", "r_sac", "target_entropy")
 _BOOLS = ("gate", "bf16", "lagrange", "latent_temperature", "online_r_star")
 _SIZES = ("hidden_sizes", "discriminator_hidden_sizes")
@@ -219,8 +250,8 @@ def _check_types(cfg: DiversityConfig) -> None:
             for n in ("observation_keys", "discriminator_keys")
             if getattr(cfg, n) is not None and not all(isinstance(k, str)
                                                        for k in getattr(cfg, n))]
-    if not isinstance(cfg.device, str):
-        bad.append(f"device={cfg.device!r} (a string)")
+    bad += [f"{n}={getattr(cfg, n)!r} (a string)" for n in ("device", "intrinsic", "constraint")
+            if not isinstance(getattr(cfg, n), str)]
     if bad:
         raise ValueError("invalid DiversityConfig values: " + ", ".join(bad))
 
@@ -271,6 +302,10 @@ def method_mismatches(method: str, values: Mapping[str, Any]) -> list[str]:
             out.append(f"agent.{name}={value(name)!r} (the preset's {preset[name]}: {want})")
     if preset.get("lagrange") and not value("lagrange"):
         out.append(f"agent.lagrange={value('lagrange')!r} (the preset's True)")
+    for name in ("intrinsic", "constraint"):  # the method's two parts
+        want = preset.get(name, _DEFAULTS[name])
+        if value(name) != want:
+            out.append(f"agent.{name}={value(name)!r} (the preset's {want!r})")
     return out
 
 

@@ -1,11 +1,16 @@
-"""DiversityAgent: one latent-conditioned SAC agent serving SAC, SAC-K, DIAYN, SAC+DIAYN and SMERL.
+"""DiversityAgent: the one latent-conditioned SAC learner, a Diversity and a Constraint passed in.
 
-The whole learning update is ``DiversityAgent.sgd_step`` (read it top to bottom):
+It serves SAC, SAC-K, DIAYN, SAC+DIAYN, SMERL and the methods beyond them: a method is a
+preset naming one Diversity (what the intrinsic reward is) and one Constraint (which
+transitions get it, with what weight), agents/parts.py. The whole learning update is
+``DiversityAgent.sgd_step`` (read it top to bottom):
 
-1. reward  = task_weight * r  +  gate * alpha * (log q(z|s') - log p(z))
-             (intrinsic part from the *current* discriminator; gate = 1[episode return >= threshold]
-             for SMERL, always 1 for DIAYN / SAC+DIAYN, no intrinsic part for SAC / SAC-K);
-2. discriminator: one Adam step on the cross-entropy of q(z|s_t);
+1. reward  = task_weight * r  +  gate * weight_z * intrinsic
+             (DIAYN's intrinsic = alpha (log q(z|s') - log p(z)) from the *current*
+             discriminator; SMERL's gate = 1[episode return >= threshold], always 1 for DIAYN /
+             SAC+DIAYN, no intrinsic part for SAC / SAC-K; weight_z = 1 unless the constraint
+             weighs latents);
+2. the diversity part's own loss (DIAYN's: one Adam step on the cross-entropy of q(z|s_t));
 3. twin critics: one Adam step on the soft TD(0) error against the target critics;
 4. policy: one Adam step on  E[T log pi(a|s,z) - min Q(s,z,a)],  a ~ pi reparameterised;
 5. temperature T: one Adam step towards the target entropy -|A|;
@@ -29,10 +34,10 @@ from typing import Any
 import dm_env
 import numpy as np
 import torch
-import torch.nn.functional as F
 from dm_env import specs
 from torch import nn
 
+from agents import parts
 from agents.config import DiversityConfig
 from smerl_dmc import observations
 from smerl_dmc.checkpoint import CheckpointError
@@ -54,9 +59,11 @@ class UpdateTerms:
     """The static shape of the update: which terms exist, and constants every member shares."""
 
     policy_dim: int                 # leading observation columns the policy and critics see
-    train_discriminator: bool       # K > 1
-    diversity: bool                 # the intrinsic reward enters the SAC reward
+    diversity: parts.Diversity      # what the intrinsic reward is (static settings)
+    train_diversity: bool           # K > 1 and the diversity part has a loss (DIAYN's q)
+    intrinsic: bool                 # the intrinsic reward enters the SAC reward
     latent_weights: bool            # the intrinsic reward is weighted per latent (coefficient)
+    latent_task_weights: bool       # the task reward is weighted per latent (coefficient)
     latent_temperature: bool        # one entropy coefficient per latent
     gamma: float
     bf16: bool                      # bf16 autocast of the forward passes
@@ -85,38 +92,26 @@ class Networks(nn.Module):
         return smerl_losses(self, batch, noise, coef, terms)
 
 
-def _autocast(terms: UpdateTerms, device: torch.device):
-    return torch.autocast(device.type, dtype=torch.bfloat16, enabled=terms.bf16)
-
-
-def _disc_input(obs: torch.Tensor, terms: UpdateTerms) -> torch.Tensor:
-    return obs if terms.disc_cols is None else obs.index_select(-1, terms.disc_cols)
-
-
 def training_reward(nets: Networks, batch: Batch, coef: Mapping[str, Any], terms: UpdateTerms
                     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(reward, intrinsic, gate) ``[B]`` each, for a minibatch:
 
-    reward = task_weight * r + gate * intrinsic,  intrinsic = alpha (log q(z|s') - log p(z))
+    reward = task_weight * r + gate * intrinsic
 
-    computed now with the current discriminator (never stored). gate is 1 for DIAYN and
-    SAC+DIAYN, 1[episode complete and its own final task return >= threshold] for SMERL;
+    with the diversity part's intrinsic reward computed now (DIAYN's: alpha (log q(z|s') -
+    log p(z)) from the current discriminator, never stored) and weighed by the constraint
+    (``parts.weigh``): gate is 1 for DIAYN and SAC+DIAYN, 1[episode complete and its own
+    final task return >= threshold] for SMERL; the Lagrangian gate weighs latents instead.
     SAC and SAC-K have no intrinsic part (intrinsic and gate are NaN there, for the stats).
     """
     reward = coef["task_weight"] * batch.reward
-    if not terms.diversity:
+    if terms.latent_task_weights:  # DOMiNO: the task reward's weight per latent
+        reward = reward * coef["latent_task_weight"][batch.latent]
+    if not terms.intrinsic:
         nan = terms.nan.expand_as(reward)
         return reward, nan, nan
-    with torch.no_grad(), _autocast(terms, reward.device):
-        log_q_next = nets.discriminator.log_prob(_disc_input(batch.next_obs, terms),
-                                                 batch.latent)
-    intrinsic = coef["alpha"] * (log_q_next + coef["log_k"])
-    if terms.latent_weights:  # smerl_lagrange: 1 / (1 + λ_z); online R*: 0 for latent 0
-        intrinsic = intrinsic * coef["latent_weight"][batch.latent]
-    # SMERL: the episode's own final task return against R_SAC - epsilon; always open for
-    # DIAYN and SAC+DIAYN (threshold -inf, gate_always).
-    gate = ((batch.episode_complete | coef["gate_always"])
-            & (batch.episode_return >= coef["threshold"])).to(intrinsic.dtype)
+    intrinsic = terms.diversity.intrinsic(nets, batch, coef, terms)
+    intrinsic, gate = parts.weigh(intrinsic, batch, coef, terms)
     return reward + gate * intrinsic, intrinsic, gate
 
 
@@ -138,18 +133,16 @@ def smerl_losses(nets: Networks, batch: Batch, noise: torch.Tensor, coef: Mappin
     if terms.latent_temperature:
         log_temperature = log_temperature[z]          # [B]: each transition its latent's
     temperature = log_temperature.detach().exp()
-    autocast = functools.partial(_autocast, terms, obs_z.device)
+    autocast = functools.partial(parts.autocast, terms, obs_z.device)
 
     # 1. Reward: task part + gated intrinsic part (see training_reward).
     reward, intrinsic, gate = training_reward(nets, batch, coef, terms)
 
-    # 2. Discriminator: cross-entropy of q(z|s_t) on every stored transition (no gate).
+    # 2. The diversity part's own loss: DIAYN's cross-entropy of q(z|s_t) on every stored
+    #    transition (no gate).
     disc_loss = disc_acc = terms.zero
-    if terms.train_discriminator:
-        with autocast():
-            logits = nets.discriminator(_disc_input(batch.obs, terms))
-        disc_loss = F.cross_entropy(logits, z)
-        disc_acc = (logits.detach().argmax(-1) == z).float().mean()
+    if terms.train_diversity:
+        disc_loss, disc_acc = terms.diversity.loss(nets, batch, terms)
 
     # 3. Twin critics: soft TD(0) error against the target critics; truncation bootstraps
     #    (discount 1), termination does not (discount 0).
@@ -174,7 +167,7 @@ def smerl_losses(nets: Networks, batch: Batch, noise: torch.Tensor, coef: Mappin
     temperature_loss = -(log_temperature * (log_prob + coef["target_entropy"])).mean()
 
     total = disc_loss + critic_loss + actor_loss + temperature_loss
-    if not terms.train_discriminator:
+    if not terms.train_diversity:
         disc_loss = disc_acc = terms.nan
     stats = torch.stack([
         critic_loss.detach(), actor_loss.detach(), temperature_loss.detach(),
@@ -261,7 +254,8 @@ class DiversityAgent:
         self.device = cfg.resolved_device()
         if cfg.num_threads and self.device.type == "cpu":
             torch.set_num_threads(cfg.num_threads)
-        self._threshold = cfg.gate_threshold()  # raises for a gate without r_sac/threshold
+        # the method's two parts (agents/parts.py; raises for a gate without r_sac/threshold)
+        self.diversity, self.constraint = parts.parts_for(cfg)
 
         # ---- observation / action layout --------------------------------------------------
         (self._keys, self._key_sizes, self.observation_size, self._policy_dim, disc_cols,
@@ -304,34 +298,32 @@ class DiversityAgent:
         self._critic_params = list(self.critic.parameters())
         self._target_params = list(self.target_critic.parameters())
         self._eye = torch.eye(k, device=self.device)
-        self._train_discriminator = k > 1
+        self._episode_diversity = k > 1  # the diversity part sees each episode's end
         # What the update computes (static) and the numbers it weighs its terms with.
         self.terms = UpdateTerms(
-            policy_dim=d, train_discriminator=self._train_discriminator,
-            diversity=cfg.diversity, latent_weights=cfg.lagrange or cfg.online_r_star,
+            policy_dim=d, diversity=self.diversity,
+            train_diversity=k > 1 and type(self.diversity).loss is not parts.Diversity.loss,
+            intrinsic=self.constraint.rewarded,
+            latent_weights=self.constraint.weights_latents,
+            latent_task_weights=self.constraint.weights_task,
             latent_temperature=cfg.latent_temperature, gamma=cfg.gamma, bf16=cfg.bf16,
             eye=self._eye,
             disc_cols=None if self._disc_all else self._disc_cols,
             nan=torch.tensor(float("nan"), device=self.device),
             zero=torch.zeros((), device=self.device))
-        self.coefficients = {
-            "task_weight": cfg.task_weight, "alpha": cfg.alpha, "log_k": self._log_k,
-            "target_entropy": self._target_entropy}
+        # What changes during training (multipliers, R*, successor features), the parts'
+        # states, and the coefficients the update reads, made from them.
+        self.diversity_state = self.diversity.init_state(k, len(disc_cols))
+        self.constraint_state = self.constraint.init_state()
         self.coefficients_version = 0  # bumped at every change (a population re-reads them)
-        # beyond SMERL: per-latent multipliers and return windows, R* from latent 0
-        self.multipliers = [0.0] * k
-        self._latent_returns: list[list[float]] = [[] for _ in range(k)]
-        self._r_star_returns: list[float] = []
-        self.r_star: float | None = None
-        self.threshold = self._threshold  # the gate's numbers (see the setter)
-        self._set_latent_weights()
+        self.refresh_coefficients()
         # update()'s keys that are numbers whenever learning runs (a NaN there is divergence;
         # the others are NaN by design for some methods): smerl_dmc.loop checks them.
         self.finite_stat_keys = tuple(
             key for key in STAT_KEYS
             if (key not in ("discriminator_loss", "discriminator_accuracy")
-                or self._train_discriminator)
-            and (key not in ("intrinsic_mean", "gate_fraction") or cfg.diversity))
+                or self.terms.train_diversity)
+            and (key not in ("intrinsic_mean", "gate_fraction") or self.terms.intrinsic))
 
         # ---- randomness: every source seeded from `seed`, none global ----------------------
         self._gen = torch.Generator(device=self.device)          # actions, minibatches, noise
@@ -383,33 +375,43 @@ class DiversityAgent:
 
     @property
     def threshold(self) -> float | None:
-        """The gate's return threshold (None when the gate is off)."""
-        return self._threshold
+        """The gate's return threshold (None when there is no gate)."""
+        return self.constraint.threshold(self.constraint_state)
 
     @threshold.setter
-    def threshold(self, value: float | None) -> None:
-        """Sets the gate's threshold (None: always open, as for DIAYN and SAC+DIAYN). The gate
-        is open when (the episode is complete or the gate is always open) and its final task
-        return >= threshold: always open is threshold -inf with ``gate_always``."""
-        self._threshold = None if value is None else float(value)
-        lagrange = self.config.lagrange  # (the multipliers replace the gate)
-        self.coefficients["threshold"] = (-math.inf if value is None or lagrange
-                                          else float(value))
-        self.coefficients["gate_always"] = value is None or lagrange
-        self.coefficients_version += 1
+    def threshold(self, value: float) -> None:
+        """Moves the gate's threshold (a gated method's only)."""
+        if "threshold" not in self.constraint_state:
+            raise ValueError(f"{self.config.method} has no gate threshold to set")
+        self.constraint_state = {**self.constraint_state, "threshold": float(value)}
+        self.refresh_coefficients()
 
-    def _set_latent_weights(self) -> None:
-        """The intrinsic reward's weight per latent: 1 / (1 + λ_z) with ``lagrange``; 0 for
-        latent 0 with ``online_r_star`` (it optimises the task alone and measures R*);
-        lagrange with online R* and no R* yet: 0 (no constraint to weigh against)."""
-        cfg = self.config
-        weights = [1.0 / (1.0 + lam) for lam in self.multipliers] if cfg.lagrange \
-            else [1.0] * self.num_latents
-        if cfg.online_r_star:
-            weights[0] = 0.0
-            if cfg.lagrange and self.r_star is None:
-                weights = [0.0] * self.num_latents
-        self.coefficients["latent_weight"] = torch.tensor(weights, device=self.device)
+    @property
+    def multipliers(self) -> list[float]:
+        """The Lagrangian gate's multiplier per latent (0 for a constraint without them)."""
+        return list(self.constraint_state.get("multipliers", [0.0] * self.num_latents))
+
+    @multipliers.setter
+    def multipliers(self, values) -> None:
+        if "multipliers" not in self.constraint_state:
+            raise ValueError(f"{self.config.method} has no Lagrange multipliers to set")
+        self.constraint_state = {**self.constraint_state,
+                                 "multipliers": [float(v) for v in values]}
+        self.refresh_coefficients()
+
+    @property
+    def r_star(self) -> float | None:
+        """R* measured online by latent 0 (None without online R*, or before it has one)."""
+        return self.constraint_state.get("r_star")
+
+    def refresh_coefficients(self) -> None:
+        """The numbers the update weighs its terms with, from the config and the parts'
+        states (a population re-reads them when ``coefficients_version`` moves)."""
+        self.coefficients = {
+            "task_weight": self.config.task_weight, "alpha": self.config.alpha,
+            "log_k": self._log_k, "target_entropy": self._target_entropy,
+            **self.diversity.coefficients(self.diversity_state, self.device),
+            **self.constraint.coefficients(self.constraint_state, self.device)}
         self.coefficients_version += 1
 
     # =========================================================================== observations
@@ -479,61 +481,28 @@ class DiversityAgent:
             "terminated": bool(terminated), "gate_open": self.gate_open(task_return),
             "intrinsic_return": float("nan"), "episode_discriminator_accuracy": float("nan"),
         }
-        if self._train_discriminator and len(idx):
+        states = (self.diversity_state, self.constraint_state)
+        if self._episode_diversity and len(idx):  # the diversity part's episode summary
             with torch.no_grad(), self._autocast():
-                next_obs = self.buffer.next_observations(idx)
-                z = torch.full((len(idx),), self._latent, dtype=torch.int64, device=self.device)
-                logits = self.discriminator(self._disc_input(next_obs))
-                log_q = F.log_softmax(logits, -1)[:, self._latent]
-                stats = torch.stack([(log_q + self._log_k).sum(),
-                                     (logits.argmax(-1) == z).float().mean()]).tolist()
-            summary["intrinsic_return"], summary["episode_discriminator_accuracy"] = stats
+                self.diversity_state, fields = self.diversity.end_episode(
+                    self.nets, self.buffer.next_observations(idx), self._latent,
+                    self.coefficients, self.terms, self.diversity_state)
+            summary.update(fields)
         if self.config.latent_temperature:  # the episode's latent's own coefficient
             summary["latent_temperature"] = float(self.log_temperature.detach()[self._latent]
                                                   .exp())
         self.num_episodes += 1
-        self._update_constraint(self._latent, task_return, summary)
+        # the constraint's episode: a multiplier's dual step, R* (SMERL's gate has none)
+        self.constraint_state, fields = self.constraint.end_episode(
+            self.constraint_state, self._latent, task_return)
+        summary.update(fields)
+        if self.diversity_state is not states[0] or self.constraint_state is not states[1]:
+            self.refresh_coefficients()
         self.last_episode = summary
-
-    def _update_constraint(self, latent: int, task_return: float, summary: dict) -> None:
-        """The options beyond SMERL, at the end of an episode of ``latent``:
-
-        - ``online_r_star``: latent 0's episode returns (stochastic training episodes, the kind
-          R_SAC is measured on) over the last ``r_star_window`` give R*; the threshold is
-          R* - eps_fraction |R*| (the gate stays shut until latent 0 has finished an episode);
-        - ``lagrange``: projected dual ascent on latent z's multiplier, λ_z <- max(0, λ_z +
-          dual_lr clip((threshold - R̂_z) / ε, -1, 1)), R̂_z the mean of z's last
-          ``dual_window`` episode returns, ε = eps_fraction |R*|: the violation in units of
-          the slack, clipped so that a latent far below the bar (an untrained one) does not
-          pile up a multiplier it takes thousands of episodes to shed."""
-        cfg = self.config
-        if not (cfg.lagrange or cfg.online_r_star):
-            return
-        if cfg.online_r_star and latent == 0:
-            self._r_star_returns = (self._r_star_returns + [task_return])[-cfg.r_star_window:]
-            self.r_star = float(np.mean(self._r_star_returns))
-            self.threshold = self.r_star - cfg.eps_fraction * abs(self.r_star)
-            self._set_latent_weights()
-        if cfg.lagrange and not (cfg.online_r_star and latent == 0) \
-                and math.isfinite(self._threshold):
-            window = (self._latent_returns[latent] + [task_return])[-cfg.dual_window:]
-            self._latent_returns[latent] = window
-            reference = self.r_star if cfg.online_r_star else cfg.r_sac
-            slack = cfg.eps_fraction * abs(reference) if reference is not None else 0.0
-            scale = slack if slack > 0 else max(abs(self._threshold), 1.0)
-            violation = min(1.0, max(-1.0, (self._threshold - float(np.mean(window))) / scale))
-            self.multipliers[latent] = max(0.0, self.multipliers[latent]
-                                           + cfg.dual_lr * violation)
-            self._set_latent_weights()
-        if cfg.lagrange:
-            summary["multiplier"] = self.multipliers[latent]
-        summary["threshold"] = self._threshold
 
     def gate_open(self, task_return: float) -> bool:
         """Whether an episode with this task return gets the intrinsic reward."""
-        if not self.config.diversity:
-            return False
-        return self._threshold is None or task_return >= self._threshold
+        return self.constraint.gate_open(self.constraint_state, task_return)
 
     # =========================================================================== learning
     def update(self, wait: bool = False) -> dict[str, float] | None:
@@ -638,10 +607,8 @@ class DiversityAgent:
                     "eval": self._eval_gen.get_state()},
             "counters": {"env_steps": self.env_steps, "num_updates": self.num_updates,
                          "num_episodes": self.num_episodes},
-            "constraint": {"multipliers": list(self.multipliers),
-                           "latent_returns": [list(r) for r in self._latent_returns],
-                           "r_star_returns": list(self._r_star_returns),
-                           "r_star": self.r_star, "threshold": self._threshold},
+            "constraint": copy.deepcopy(self.constraint_state),
+            "diversity": copy.deepcopy(self.diversity_state),
             "episode": {"latent": self._latent, "length": self._episode_length,
                         "obs": None if self._obs is None else torch.from_numpy(self._obs.copy()),
                         "last_episode": self.last_episode},
@@ -697,14 +664,10 @@ class DiversityAgent:
         self._gen.set_state(state["rng"]["train"])
         self._latent_gen.set_state(state["rng"]["latent"])
         self._eval_gen.set_state(state["rng"]["eval"])
-        constraint = state.get("constraint")  # (absent in states written before the options)
-        if constraint is not None:
-            self.multipliers = [float(x) for x in constraint["multipliers"]]
-            self._latent_returns = [list(r) for r in constraint["latent_returns"]]
-            self._r_star_returns = list(constraint["r_star_returns"])
-            self.r_star = constraint["r_star"]
-            self.threshold = constraint["threshold"]
-            self._set_latent_weights()
+        # the parts' states (a state written before the parts holds every constraint's keys)
+        self.constraint_state = _restore(self.constraint_state, state.get("constraint"))
+        self.diversity_state = _restore(self.diversity_state, state.get("diversity"))
+        self.refresh_coefficients()
         counters = state["counters"]
         self.env_steps = int(counters["env_steps"])
         self.num_updates = int(counters["num_updates"])
@@ -717,3 +680,14 @@ class DiversityAgent:
         self.last_episode = episode["last_episode"]
         self._act_in[0, self._policy_dim:] = 0.0
         self._act_in[0, self._policy_dim + self._latent] = 1.0
+
+
+def _restore(fresh: dict, saved: Mapping[str, Any] | None) -> dict:
+    """A part's state from a checkpoint: the saved values of the keys a fresh state has."""
+    if saved is None:
+        return fresh
+    missing = [key for key in fresh if key not in saved]
+    if missing:
+        raise CheckpointError("the checkpoint's constraint or diversity state lacks "
+                              + ", ".join(missing))
+    return {key: copy.deepcopy(saved[key]) for key in fresh}

@@ -39,6 +39,7 @@ import torch
 from torch.func import functional_call, vmap
 
 from agents.diversity import STAT_KEYS, DiversityAgent, UpdateTerms
+from agents.parts import diversity_for
 from smerl_dmc.loop import NonFiniteError
 from smerl_dmc.replay import Batch
 
@@ -55,8 +56,9 @@ _INTRINSIC_STATS = ("intrinsic_mean", "gate_fraction")
 def compatibility_key(config) -> tuple:
     """Members whose DiversityConfigs give the same key can share a population."""
     values = config.to_dict()
+    diversity = diversity_for(config)
     return tuple((name, repr(values[name])) for name in SHARED_FIELDS) + (
-        ("device", str(config.resolved_device())),)
+        ("device", str(config.resolved_device())), ("diversity", repr(diversity)))
 
 
 class Population:
@@ -116,18 +118,23 @@ class Population:
 
         # ---- what the one-agent loss needs, per member (vmapped) and shared (static) ------
         # a term any member computes is computed for all (neutral numbers for the others)
-        anyone = dict(diversity=any(m.terms.diversity for m in members),
-                      latent_weights=any(m.terms.latent_weights for m in members))
+        anyone = {name: any(getattr(m.terms, name) for m in members)
+                  for name in ("intrinsic", "latent_weights", "latent_task_weights")}
         self.terms = dataclasses.replace(first.terms, **anyone)
         for i, m in enumerate(members):
             mine = dataclasses.replace(m.terms, **anyone)
             if not _same_terms(mine, self.terms):
-                raise ValueError(f"member {i} computes a different update (gamma, bf16, "
-                                 "observation columns)")
+                raise ValueError(f"member {i} computes a different update (diversity part, "
+                                 "gamma, bf16, observation columns)")
         self._coef_keys = tuple(first.coefficients)
+        for i, m in enumerate(members):
+            if tuple(m.coefficients) != self._coef_keys:
+                raise ValueError(f"member {i}'s parts weigh their terms with other numbers "
+                                 f"({', '.join(m.coefficients)} against "
+                                 f"{', '.join(self._coef_keys)})")
         self._stat_nan = torch.zeros(n, len(STAT_KEYS), dtype=torch.bool, device=self.device)
         for i, m in enumerate(members):
-            if not m.config.diversity:
+            if not m.terms.intrinsic:
                 for key in _INTRINSIC_STATS:
                     self._stat_nan[i, STAT_KEYS.index(key)] = True
         self.refresh_coefficients()
@@ -157,13 +164,9 @@ class Population:
         coef = {}
         for key in self._coef_keys:
             values = [m.coefficients[key] for m in self.members]
-            if isinstance(values[0], torch.Tensor):  # per latent: [N, K]
+            if isinstance(values[0], torch.Tensor):  # each member's tensor, its dtype kept
                 coef[key] = torch.stack(values).to(self.device)
-            elif key == "gate_always":
-                coef[key] = torch.tensor(values, dtype=torch.bool, device=self.device)
-            elif key == "threshold":  # compared with float64 episode returns
-                coef[key] = torch.tensor(values, dtype=torch.float64, device=self.device)
-            else:
+            else:  # the config's numbers
                 coef[key] = torch.tensor(values, dtype=torch.float32, device=self.device)
         self._coef = coef
 

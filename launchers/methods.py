@@ -50,6 +50,9 @@ _TABLE = (  # labels and markers of the official plotting script; SMERL black an
     # beyond the paper: SMERL with a Lagrange multiplier per latent (docs/beyond_smerl.md)
     Method("smerl_lagrange", "SMERL-Lagrange", dict(marker="x", color="black", linestyle="--"),
            paper=False),
+    # beyond the paper: DOMiNO's successor-feature diversity under a Lagrangian constraint
+    # (agents/domino.py)
+    Method("domino", "DOMiNO", dict(marker="v", color="tab:purple"), paper=False),
     # the paper trains RARL for 5x the env steps of SAC
     Method("rarl", "RARL", dict(marker="s"), budget_factor=5),
 )

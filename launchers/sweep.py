@@ -58,6 +58,11 @@ PRESETS["beyond_nav2d"] = dict(
             (("nav2d",), ("smerl",), ("agent.latent_temperature=True",)),
             (("nav2d",), ("smerl",), ("agent.online_r_star=True",))],
     seeds=("0", "1", "2", "3", "4"), evaluate=("barrier_plus", "barrier_minus"))
+# DOMiNO (agents/domino.py), 5 seeds, judged against beyond_nav2d's plain SMERL runs
+# (docs/beyond_smerl.md, section 5).
+PRESETS["domino_nav2d"] = dict(blocks=[(("nav2d",), ("domino",), ())],
+                               seeds=("0", "1", "2", "3", "4"),
+                               evaluate=("barrier_plus", "barrier_minus"))
 
 
 # --------------------------------------------------------------------------------------------

@@ -60,13 +60,23 @@ def add_episode(agent, rewards, latent, obs=None, terminal=False):
 def test_method_presets():
     expect = {"sac": (1, 1.0, 0.0, False), "sac_k": (5, 1.0, 0.0, False),
               "diayn": (5, 0.0, 1.0, False), "sac_diayn": (5, 1.0, 0.5, False),
-              "smerl": (5, 1.0, 10.0, True), "smerl_lagrange": (5, 1.0, 10.0, True)}
+              "smerl": (5, 1.0, 10.0, True), "smerl_lagrange": (5, 1.0, 10.0, True),
+              "domino": (5, 1.0, 1.0, True)}
     assert tuple(expect) == agents.METHODS
     assert method_config("smerl_lagrange").lagrange and not method_config("smerl").lagrange
     for method, (k, w, alpha, gate) in expect.items():
         cfg = method_config(method)
         assert (cfg.num_latents, cfg.task_weight, cfg.alpha, cfg.gate) == (k, w, alpha, gate)
         assert cfg.method == method
+    # ... and each names one Diversity and one Constraint (the table of agents/config.py)
+    named = {"sac": ("discriminator", "Never"), "sac_k": ("discriminator", "Never"),
+             "diayn": ("discriminator", "Always"), "sac_diayn": ("discriminator", "Always"),
+             "smerl": ("discriminator", "ReturnGate"),
+             "smerl_lagrange": ("discriminator", "LagrangianGate"),
+             "domino": ("successor_features", "MixingConstraint")}
+    for method, (diversity, constraint) in named.items():
+        d, c = agents.parts.parts_for(method_config(method, r_sac=-10.0))
+        assert (d.name, type(c).__name__) == (diversity, constraint)
     assert agents.METHODS == tuple(agents.config._PRESETS)  # one list: the presets'
     cfg = method_config("smerl", num_latents=3, batch_size=7)
     assert cfg.num_latents == 3 and cfg.batch_size == 7

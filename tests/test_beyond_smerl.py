@@ -28,9 +28,10 @@ def _agent(method="smerl", seed=0, steps=0, **overrides):
 
 
 def _end_episode(agent, latent, task_return):
-    """Feeds the constraint bookkeeping one finished episode of ``latent``."""
-    summary = {}
-    agent._update_constraint(latent, task_return, summary)
+    """Feeds the agent's constraint one finished episode of ``latent``; its summary fields."""
+    agent.constraint_state, summary = agent.constraint.end_episode(agent.constraint_state,
+                                                                   latent, task_return)
+    agent.refresh_coefficients()
     return summary
 
 
@@ -55,11 +56,9 @@ def test_lagrange_weights_the_intrinsic_reward_of_each_transition_by_its_latent(
     agent = _agent("smerl_lagrange", r_sac=-10.0, steps=400)
     batch = agent.buffer.sample(64, torch.Generator().manual_seed(0))
     agent.multipliers = [0.0] * 5
-    agent._set_latent_weights()
     _, plain, gate = agent.training_reward(batch)
     assert torch.all(gate == 1.0)                      # the multiplier replaces the gate
     agent.multipliers = [0.0, 1.0, 3.0, 0.0, 9.0]
-    agent._set_latent_weights()
     reward, weighted, _ = agent.training_reward(batch)
     w = torch.tensor([1.0, 0.5, 0.25, 1.0, 0.1])[batch.latent]
     torch.testing.assert_close(weighted, plain * w)
@@ -103,7 +102,7 @@ def test_online_r_star_comes_from_latent_0_which_gets_no_intrinsic_reward():
     _end_episode(agent, 0, -14.0)                      # window 2: mean of -12, -14
     assert agent.r_star == pytest.approx(-13.0)
     assert agent.threshold == pytest.approx(-13.0 - 0.05 * 13.0)
-    assert agent.coefficients["threshold"] == pytest.approx(agent.threshold)
+    assert float(agent.coefficients["threshold"]) == pytest.approx(agent.threshold)
 
 
 def test_lagrange_with_online_r_star_waits_for_r_star():
@@ -156,7 +155,6 @@ def test_population_member_equals_standalone_with_each_option(options):
     if options.get("lagrange"):  # distinct weights per latent
         for a in (members[0], twins[0]):
             a.multipliers = [0.0, 1.0, 3.0, 0.0, 9.0]
-            a._set_latent_weights()
     pop = Population(members)
     g = torch.Generator().manual_seed(5)
     batches = [a.buffer.sample(64, g) for a in members]
