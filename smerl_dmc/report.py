@@ -275,7 +275,11 @@ def gate_health(record: dict) -> dict | None:
 
 def gate_never_opened(record: dict) -> bool:
     """Whether the gated run's gate never opened: no training episode at or above the
-    threshold (False where that is not known)."""
+    threshold (False where that is not known, and for a constraint other than the gate, such
+    as DOMiNO's mixing, under which such a run still got its diversity reward)."""
+    agent = (record.get("config") or {}).get("agent") or {}
+    if agent.get("constraint", "gate") != "gate":
+        return False
     health = gate_health(record)
     return bool(health and health["episodes"] and not health["opened"])
 

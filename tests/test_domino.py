@@ -150,3 +150,15 @@ def test_the_parts_are_checked_by_name_and_belong_to_their_method():
     # a run of one method that names another's parts is not that method
     assert agents.config.method_mismatches("smerl", {"intrinsic": "successor_features"}) == [
         "agent.intrinsic='successor_features' (the preset's 'discriminator')"]
+
+
+def test_a_domino_run_below_the_threshold_is_not_marked_as_trained_without_diversity():
+    from smerl_dmc import report
+
+    health = {"episodes": 10, "opened": 0, "over_last": 0.0, "over_all": 0.0}
+    smerl = {"config": {"agent": {"gate": True}}, "training": {"gate": health}}
+    mixing = {"config": {"agent": {"gate": True, "constraint": "mixing"}},
+              "training": {"gate": health}}
+    assert report.gate_never_opened(smerl)       # SMERL's hard gate: it trained as SAC-K
+    assert not report.gate_never_opened(mixing)  # DOMiNO's mixing still paid its diversity
+    assert report.gate_health(mixing) == health  # its share of near-optimal episodes
