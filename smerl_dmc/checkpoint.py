@@ -56,14 +56,26 @@ def _encode(obj: Any) -> Any:
         for key in obj:
             if not isinstance(key, (str, int)):
                 raise CheckpointError(f"checkpoint dict keys must be str or int, got {key!r}")
-        return {key: _encode(value) for key, value in obj.items()}
+        return {_encode(key): _encode(value) for key, value in obj.items()}
     if isinstance(obj, list):
         return [_encode(v) for v in obj]
     if isinstance(obj, tuple):
         return tuple(_encode(v) for v in obj)
-    if obj is None or isinstance(obj, (bool, int, float, str, bytes)):
+    if isinstance(obj, str):
+        return _own_copy(obj)
+    if obj is None or isinstance(obj, (bool, int, float, bytes)):
         return obj
     raise CheckpointError(f"cannot checkpoint an object of type {type(obj).__name__}")
+
+
+def _own_copy(text: str) -> str:
+    """``text`` as a string object of its own. pickle writes a string it has seen before (the
+    same object) as a reference to it, so a file's bytes would depend on which of its strings
+    one process happens to share (a config value and a dict key both the interned literal
+    ``"discriminator"`` in a training process, two objects in one that read the config from
+    JSON); with every string its own object, the bytes depend on the values only. (CPython
+    keeps one object per string of length 0 or 1, the same in every process.)"""
+    return text.encode("utf-8", "surrogatepass").decode("utf-8", "surrogatepass")
 
 
 def _decode(obj: Any) -> Any:

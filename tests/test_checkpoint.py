@@ -42,6 +42,18 @@ def test_round_trip_of_nested_state_with_numpy(tmp_path):
     assert os.listdir(path.parent) == ["ckpt.pt"]  # no temporary file left behind
 
 
+def test_a_files_bytes_depend_on_its_values_not_on_which_strings_are_shared(tmp_path):
+    # One object used twice (an interned literal as a key and as a value, as in a training
+    # process), against equal strings that are distinct objects (as when read from JSON).
+    shared = "discriminator"
+    distinct = "".join(["discri", "minator"])
+    assert distinct == shared and distinct is not shared
+    checkpoint.save(tmp_path / "a.pt", {shared: 1, "config": {"intrinsic": shared}})
+    checkpoint.save(tmp_path / "b.pt", {shared: 1, "config": {"intrinsic": distinct}})
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
+    assert checkpoint.load(tmp_path / "a.pt") == {shared: 1, "config": {"intrinsic": shared}}
+
+
 def test_failed_save_keeps_the_old_file_and_leaves_no_temp(tmp_path):
     path = tmp_path / "ckpt.pt"
     checkpoint.save(path, {"x": 1})
