@@ -26,6 +26,7 @@ from agents.factory import (
     DIVERSITY,
     FAMILIES,
     RARL,
+    config_class,
     family,
     make_agent,
     memory_estimate,
@@ -36,5 +37,5 @@ from agents.rarl import RarlAgent, RarlConfig, rarl_config
 
 __all__ = ["ALL_METHODS", "DIVERSITY", "FAMILIES", "METHODS", "PAPER_NAV2D", "RARL", "STAT_KEYS",
            "DiversityAgent", "DiversityConfig", "LatentPolicy", "RarlAgent", "RarlConfig",
-           "family", "make_agent", "memory_estimate", "method_config", "method_mismatches",
-           "parse_agent_config", "rarl_config"]
+           "config_class", "family", "make_agent", "memory_estimate", "method_config",
+           "method_mismatches", "parse_agent_config", "rarl_config"]

@@ -31,11 +31,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import numbers
 from collections.abc import Mapping
 from typing import Any
 
 import torch
+
+from smerl_dmc import fields
 
 _PRESETS: dict[str, dict[str, Any]] = {
     "sac": dict(num_latents=1, task_weight=1.0, alpha=0.0, gate=False),
@@ -213,45 +214,13 @@ class DiversityConfig:
 
 
 _DEFAULTS = {f.name: f.default for f in dataclasses.fields(DiversityConfig)}
-_INTS = ("num_latents", "batch_size", "updates_per_step", "learning_starts", "max_episode_steps",
-         "buffer_episodes", "num_threads", "dual_window", "r_star_window")
-_OPTIONAL_INTS = ("buffer_size",)
-_FLOATS = ("task_weight", "alpha", "eps_fraction", "learning_rate", "gamma", "tau",
-           "init_temperature", "log_std_min", "log_std_max", "dual_lr", "sf_rate")
-_OPTIONAL_FLOATS = ("threshold", "r_sac", "target_entropy")
-_BOOLS = ("gate", "bf16", "lagrange", "latent_temperature", "online_r_star")
-_SIZES = ("hidden_sizes", "discriminator_hidden_sizes")
-
-
-def _is_int(value) -> bool:
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
-
-
-def _is_finite(value) -> bool:
-    return (isinstance(value, numbers.Real) and not isinstance(value, bool)
-            and math.isfinite(value))
-
-
 def _check_types(cfg: DiversityConfig) -> None:
-    """Every field has its kind of value: integers, finite numbers (no NaN or infinity: a NaN
-    R_SAC would shut the gate for good), booleans, tuples of integers, strings."""
-    bad = [f"{n}={getattr(cfg, n)!r} (an integer)" for n in _INTS if not _is_int(getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (an integer or None)" for n in _OPTIONAL_INTS
-            if getattr(cfg, n) is not None and not _is_int(getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (a finite number)" for n in _FLOATS
-            if not _is_finite(getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (a finite number or None)" for n in _OPTIONAL_FLOATS
-            if getattr(cfg, n) is not None and not _is_finite(getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (True or False)" for n in _BOOLS
-            if not isinstance(getattr(cfg, n), bool)]
-    bad += [f"{n}={getattr(cfg, n)!r} (positive integers)" for n in _SIZES
-            if getattr(cfg, n) is not None and not all(_is_int(h) for h in getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (strings)"
-            for n in ("observation_keys", "discriminator_keys")
-            if getattr(cfg, n) is not None and not all(isinstance(k, str)
-                                                       for k in getattr(cfg, n))]
-    bad += [f"{n}={getattr(cfg, n)!r} (a string)" for n in ("device", "intrinsic", "constraint")
-            if not isinstance(getattr(cfg, n), str)]
+    """Every field holds the kind of value its annotation names (smerl_dmc/fields.py):
+    integers, finite numbers (no NaN or infinity: a NaN R_SAC would shut the gate for good),
+    booleans, tuples of integers or strings, strings; None where the annotation allows it."""
+    bad = [f"{name}={getattr(cfg, name)!r} ({why})"
+           for name, kind in fields.kinds(DiversityConfig).items()
+           if (why := fields.problem(getattr(cfg, name), kind)) is not None]
     if bad:
         raise ValueError("invalid DiversityConfig values: " + ", ".join(bad))
 

@@ -43,11 +43,16 @@ def family(method: str) -> str:
     raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(ALL_METHODS)}")
 
 
+def config_class(method: str) -> type[DiversityConfig] | type[RarlConfig]:
+    """The config dataclass of ``method``'s family: its fields' annotations say what each of
+    a run's ``agent.X`` settings holds (smerl_dmc/fields.py)."""
+    return RarlConfig if family(method) == RARL else DiversityConfig
+
+
 def parse_agent_config(method: str, values: Mapping[str, Any]) -> DiversityConfig | RarlConfig:
     """``values`` (an agent section, e.g. a run config's ``agent``) as the config class of
     ``method``'s family, checked (ValueError or TypeError naming the bad field)."""
-    cls = RarlConfig if family(method) == RARL else DiversityConfig
-    return cls.from_dict(values)
+    return config_class(method).from_dict(values)
 
 
 def _values(section) -> dict[str, Any]:

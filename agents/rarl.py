@@ -27,8 +27,6 @@ Evaluation sees the protagonist only: ``act`` / ``policy`` / ``policy_state_dict
 from __future__ import annotations
 
 import dataclasses
-import math
-import numbers
 from collections.abc import Mapping
 from typing import Any
 
@@ -39,7 +37,7 @@ from dm_env import specs
 
 from agents.diversity import LatentPolicy
 from agents.trpo import TRPO_STAT_KEYS, Rollout, TrpoConfig, TrpoLearner
-from smerl_dmc import observations
+from smerl_dmc import fields, observations
 from smerl_dmc.checkpoint import CheckpointError
 
 PLAYERS = ("protagonist", "adversary")
@@ -86,28 +84,18 @@ class RarlConfig:
         for name in ("hidden_sizes", "value_hidden_sizes", "observation_keys"):
             value = getattr(self, name)
             if value is not None:
-                if isinstance(value, str):
-                    value = (value,)
-                value = tuple(value)
-                if name != "observation_keys":
-                    if not all(isinstance(v, numbers.Integral) and not isinstance(v, bool)
-                               for v in value):
-                        raise ValueError(f"invalid RarlConfig values: {name}={value!r} "
-                                         "(positive integers)")
-                    value = tuple(int(v) for v in value)
-                setattr(self, name, value)
+                setattr(self, name, (value,) if isinstance(value, str) else tuple(value))
         if self.method != "rarl":
             raise ValueError(f"RarlConfig.method must be 'rarl', got {self.method!r}")
-        bad_numbers = [f.name for f in dataclasses.fields(self)
-                      if f.type in ("int", "float") and not (
-                          isinstance(getattr(self, f.name), numbers.Real)
-                          and not isinstance(getattr(self, f.name), bool)
-                          and math.isfinite(getattr(self, f.name))
-                          and (f.type == "float" or isinstance(getattr(self, f.name),
-                                                               numbers.Integral)))]
-        if bad_numbers:
-            raise ValueError("invalid RarlConfig values: " + ", ".join(
-                f"{n}={getattr(self, n)!r} (a finite number)" for n in bad_numbers))
+        # every field holds the kind of value its annotation names (smerl_dmc/fields.py)
+        wrong = [f"{name}={getattr(self, name)!r} ({why})"
+                 for name, kind in fields.kinds(RarlConfig).items()
+                 if (why := fields.problem(getattr(self, name), kind)) is not None]
+        if wrong:
+            raise ValueError("invalid RarlConfig values: " + ", ".join(wrong))
+        for name in ("hidden_sizes", "value_hidden_sizes"):  # (numpy integers become ints)
+            if getattr(self, name) is not None:
+                setattr(self, name, tuple(int(v) for v in getattr(self, name)))
         checks = {
             "protagonist_iterations": self.protagonist_iterations >= 1,
             "adversary_iterations": self.adversary_iterations >= 0,

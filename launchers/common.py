@@ -130,7 +130,7 @@ def apply_overrides(config, overrides: dict[str, str]):
                     raise UserError(f"config.{key} is a group of settings, not a value; set "
                                     f"one of its keys (--config.{key}.KEY=...): "
                                     + ", ".join(sorted(node[part].keys())))
-                value = _parse_value(text, node[part], key)
+                value = _parse_setting(config, parts, text, node[part], key)
                 try:
                     with node.unlocked():
                         node[part] = value
@@ -141,6 +141,39 @@ def apply_overrides(config, overrides: dict[str, str]):
                 if not hasattr(node, "keys"):
                     raise UserError(f"config.{'.'.join(parts[:depth + 1])} is not a group")
     return config
+
+
+def _parse_setting(config, parts: list[str], text: str, current, key: str):
+    """``text`` as the value of the setting ``parts`` of ``config``: an ``agent.X`` by the
+    annotation of field X of the method's agent config class (smerl_dmc/fields.py: one source
+    of truth for what each agent setting holds, None where it allows it); any other setting
+    by the kind of its current value."""
+    kind = _agent_field_kind(config, parts)
+    if kind is None:
+        return _parse_value(text, current, key)
+    from smerl_dmc import fields
+
+    try:
+        value = fields.parse(text, kind, key)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    if isinstance(value, tuple) and isinstance(current, list):
+        return list(value)  # (a config read back from JSON holds lists)
+    return value
+
+
+def _agent_field_kind(config, parts: list[str]):
+    """The ``fields.Kind`` of ``agent.X`` (``parts == ["agent", X]``); None for any other
+    setting, or where the method is unknown (its own check reports it)."""
+    if len(parts) != 2 or parts[0] != "agent":
+        return None
+    import agents
+    from smerl_dmc import fields
+
+    try:
+        return fields.kinds(agents.config_class(config.method)).get(parts[1])
+    except (ValueError, AttributeError, KeyError):
+        return None
 
 
 def _task_options(config) -> dict:

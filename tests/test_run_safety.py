@@ -76,12 +76,14 @@ def trained(tmp_path_factory):
     (["--config.eval.workers=-2"], "config.eval.workers=-2 is out of range; valid: >= 0"),
     (["--config.eval.force_mode=gentle"], "config.eval.force_mode='gentle'; valid: pulse"),
     (["--seed=-1"], "--seed=-1 is out of range; valid: 0..4294967295"),
-    (["--config.agent.hidden_sizes=abc"], "hidden_sizes=('abc',) (positive integers)"),
+    (["--config.agent.hidden_sizes=abc"],
+     "config.agent.hidden_sizes is a tuple of ints; got 'abc'"),
     (["--config.agent.hidden_sizes=0,32"], "hidden_sizes=(0, 32)"),
     (["--config.agent.batch_size=0"], "batch_size=0"),
     (["--config.agent.buffer_size=0"], "buffer_size=0"),
     (["--config.agent.num_threads=-1"], "num_threads=-1"),
-    (["--config.agent.r_sac=nan"], "r_sac='nan' (a finite number or None)"),
+    (["--config.agent.r_sac=nan"], "r_sac=nan (a finite number or None)"),
+    (["--config.agent.r_sac=high"], "config.agent.r_sac is a float or none; got 'high'"),
     (["--config.agent.learning_rate=inf"], "learning_rate=inf (a finite number)"),
     (["--config.agent=5"], "config.agent is a group of settings, not a value"),
 ])
@@ -100,7 +102,9 @@ def test_a_corrected_retry_is_never_refused(tmp_path):
                       (["--method=smerl"], {"agent.r_sac": "nan"})):
         proc = launch("train", *SAC, *args, f"--workdir={wd}", config={**TINY, **bad},
                       check=False)
-        assert "out of range" in error_line(proc) or "invalid DiversityConfig" in proc.stderr
+        line = error_line(proc)
+        assert ("out of range" in line or "invalid DiversityConfig" in line
+                or "config.agent.hidden_sizes is a tuple of ints" in line), line
         assert not wd.exists()
     proc = launch("train", "--task=nav2d", "--method=sac", "--seed=-1", f"--workdir={wd}",
                   config=TINY, check=False)
