@@ -115,14 +115,15 @@ def evaluate_job(runs_root: str, run: str, condition: str) -> dict:
     torch.set_num_threads(1)
     t0 = time.perf_counter()
     workdir = os.path.join(runs_root, run)
-    config = runs.load_run_config(workdir)
+    handle = runs.Run.open(workdir)
+    config = handle.config
     perturbation, options = configs.eval_conditions(config.task)[condition]
     levels = [float(x) for x in tasks.levels(config.task, perturbation,
                                              config.env.get("robot", "dm"))]
-    policy = runs.load_policy(workdir)
+    policy = handle.policy()
     latents = list(range(policy.num_latents))
     seed = int(config.eval.seed)
-    cache = ev.EnvCache(runs.eval_env_factory(config, perturbation, **options))
+    cache = ev.EnvCache(handle.env_factory(perturbation, **options))
     with open(os.path.join(workdir, "eval", f"{condition}.json")) as f:
         committed = json.load(f)
     per_level, steps = [], 0

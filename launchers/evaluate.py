@@ -28,7 +28,6 @@ the selected latent per level; without ``--selection`` nothing changes.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import os
 import re
@@ -251,15 +250,18 @@ def check_output_dir(directory: str) -> None:
         raise common.UserError(f"cannot write the evaluation: {e}") from None
 
 
-def evaluate(workdir: str, condition: str | Condition, *, n_select=None, n_report=None,
+def evaluate(workdir: str | runs.Run, condition: str | Condition, *, n_select=None, n_report=None,
              workers=None, force: bool = False, progress: bool = True, selection: str | None = None,
              budget: int | None = None) -> dict:
     """Evaluates the finished run in ``workdir`` on one evaluation condition (or the alias
     ``force``, or a ``Condition`` of one's own) and writes ``eval/<condition>.json``; an
     existing file is returned unless ``force``. With ``selection`` (and ``budget``, default
     K × n_select), the budgeted selection phase instead, written to
-    ``eval/budget/<condition>.<selection>-<budget>.json``."""
-    config = runs.load_run_config(workdir)
+    ``eval/budget/<condition>.<selection>-<budget>.json``. ``workdir`` may be a ``runs.Run``
+    already open (its config checked once for several conditions)."""
+    # config.json read and checked once, for every condition and every worker
+    run = workdir if isinstance(workdir, runs.Run) else runs.Run.open(workdir)
+    workdir, config = run.workdir, run.config
     runs.read_final(workdir)  # refuses unfinished runs
     own = condition if isinstance(condition, Condition) else None
     if own is not None:  # a condition of one's own (read_condition_file)
@@ -273,7 +275,7 @@ def evaluate(workdir: str, condition: str | Condition, *, n_select=None, n_repor
     if selection is None:
         path = eval_path(workdir, condition)
     else:  # the budget's default and its check need the run's K
-        agent = runs.load_policy(workdir)
+        agent = run.policy()
         k = int(agent.num_latents)
         n = int(config.eval.n_select if n_select is None else n_select)
         budget = k * n if budget is None else int(budget)
@@ -303,10 +305,10 @@ def evaluate(workdir: str, condition: str | Condition, *, n_select=None, n_repor
         options.pop("backend")  # the run's config.env decides the backend (and the robot)
         options.pop("robot", None)
     workers = resolve_workers(workers, len(levels))
-    make_env = runs.eval_env_factory(config, perturbation, **cond_options)
-    make_policy = functools.partial(runs.load_policy, workdir)
+    make_env = run.env_factory(perturbation, **cond_options)
+    make_policy = run.policy  # (a worker process gets the Run, its config checked here)
     # Loaded here first: an unreadable policy.pt is one clear error, not one per worker process.
-    agent = agent or runs.load_policy(workdir)
+    agent = agent or run.policy()
     label = f"{config.task}/{config.method}/s{config.seed} {condition}"
     if selection is not None:
         label += f" ({selection}, budget {budget})"
@@ -336,7 +338,7 @@ def evaluate(workdir: str, condition: str | Condition, *, n_select=None, n_repor
         print(f"[eval {label}] every latent on the unperturbed task ({n_select} episode"
               f"{'s' if n_select != 1 else ''} each, for the sub-optimality figure)",
               file=sys.stderr, flush=True)
-    base = evaluation.evaluate_level(runs.eval_env_factory(config, None), agent, 0.0,
+    base = evaluation.evaluate_level(run.env_factory(None), agent, 0.0,
                                      evaluation.UNPERTURBED_LEVEL,
                                      n_select=n_select, n_report=1, seed=int(config.eval.seed))
     out.update({
@@ -408,7 +410,8 @@ def main(argv):
     del argv  # (positional arguments are refused by common.main_with_errors)
     if not FLAGS.workdir:
         raise common.UserError("--workdir is required")
-    config = runs.load_run_config(FLAGS.workdir)
+    run = runs.Run.open(FLAGS.workdir)
+    config = run.config
     check_counts(*(1 if v is None else v for v in (FLAGS.n_select, FLAGS.n_report)),
                  0 if FLAGS.workers is None else FLAGS.workers)
     check_selection(FLAGS.selection, FLAGS.budget)
@@ -419,7 +422,7 @@ def main(argv):
     else:
         chosen = selected_conditions(config, FLAGS.perturbation)
     for p in chosen:
-        evaluate(FLAGS.workdir, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
+        evaluate(run, p, n_select=FLAGS.n_select, n_report=FLAGS.n_report,
                  workers=FLAGS.workers, force=FLAGS.force, selection=FLAGS.selection,
                  budget=FLAGS.budget)
 

@@ -36,7 +36,8 @@ def beside(out: str, suffix: str) -> str:
 
 def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
            out: str | None = None, seed: int = 0, latents=None) -> str:
-    config = runs.load_run_config(workdir)
+    run = runs.Run.open(workdir)
+    config = run.config
     condition = perturbation
     if perturbation is not None:
         conditions = configs.eval_conditions(config.task)
@@ -56,7 +57,7 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
         except (TypeError, ValueError):
             raise common.UserError(f"--latents must be integers (comma separated); got "
                                    f"{','.join(map(str, latents))}") from None
-    agent = runs.load_policy(workdir)
+    agent = run.policy()
     latents = list(range(agent.num_latents)) if latents is None else latents
     for z in latents:
         if not 0 <= z < agent.num_latents:
@@ -65,7 +66,7 @@ def record(workdir: str, perturbation: str | None = None, level: float = 0.0, *,
     if os.path.isdir(out):
         raise common.UserError(f"--out {out} is a directory; give a file name (F.rrd)")
     try:
-        env = runs.make_env(config, perturbation=perturbation, level=level, seed=seed, **options)
+        env = run.env(perturbation=perturbation, level=level, seed=seed, **options)
     except ValueError as e:
         raise common.UserError(str(e)) from None
     planar = tasks.spec(config.task).planar  # paths in the ground plane (x, y)

@@ -9,7 +9,8 @@ is refused, docs/errors.md).
 
 Every load of a run checks its config.json (``read_run_config``: task, method and the agent
 section's defining fields against the method's preset) and, for the policy, that config.json
-is the task and method the policy was trained on (``load_policy``).
+is the task and method the policy was trained on (``Run.policy``). ``Run.open(workdir)`` does
+the first once and is what evaluation, recording and their worker processes receive.
 """
 
 from __future__ import annotations
@@ -457,26 +458,77 @@ def load_policy_state(agent, state: dict) -> None:
     agent.load_policy_state_dict(state)
 
 
+class Run:
+    """One run directory with its config read and checked once (``Run.open``): what
+    evaluation, recording, their environment factories and their worker processes receive.
+
+    ``config`` is the run's full config (a ConfigDict); ``env`` builds one of its environments,
+    ``env_factory`` a picklable ``make_env(level, seed)`` for evaluation's workers, ``policy``
+    loads its trained policy. A Run pickles as its workdir and its checked config (JSON), so a
+    worker process neither reads config.json nor rebuilds the config from its preset."""
+
+    def __init__(self, workdir: str | None, config: ml_collections.ConfigDict):
+        self.workdir = workdir
+        self.config = config
+
+    @classmethod
+    def open(cls, workdir: str) -> Run:
+        """The run in ``workdir``, its config.json read and checked (``read_run_config``):
+        UserError naming what is wrong and how to recover."""
+        return cls(workdir, load_run_config(workdir))
+
+    def __getstate__(self) -> dict:
+        return {"workdir": self.workdir, "config": json.dumps(config_to_json(self.config))}
+
+    def __setstate__(self, state: dict) -> None:
+        data = json.loads(state["config"])
+        data.pop("format", None)
+        self.workdir, self.config = state["workdir"], ml_collections.ConfigDict(data)
+
+    def __repr__(self) -> str:
+        c = self.config
+        return f"Run({self.workdir!r}: {c.task}/{c.method}/s{c.seed})"
+
+    def env(self, *, perturbation=None, level=0.0, seed=None, **extra):
+        """One of the run's environments (``make_env``: its task with its config.env options,
+        under ``perturbation`` at ``level``)."""
+        return make_env(self.config, perturbation=perturbation, level=level, seed=seed, **extra)
+
+    def env_factory(self, perturbation, **options):
+        """A picklable ``make_env(level, seed)`` for smerl_dmc.evaluation's worker processes."""
+        return functools.partial(_run_env, self, perturbation, options)
+
+    def policy(self):
+        """The trained agent of the finished run (networks only), ready for ``act``; refuses
+        (UserError) a missing or unreadable policy.pt and a config.json that is not the one
+        the policy was trained under."""
+        workdir, config = self.workdir, self.config
+        path = policy_checkpoint(workdir)
+        if not os.path.exists(path):
+            if is_finished(workdir) and os.path.exists(latest_checkpoint(workdir)):
+                raise common.UserError(
+                    f"{workdir} has no trained policy ({path}) although it finished training; "
+                    f"launchers.train --workdir={workdir} --resume rebuilds it from "
+                    f"{latest_checkpoint(workdir)}")
+            raise common.UserError(f"{workdir} has no trained policy ({path}); train it first")
+        env = self.env(seed=0)
+        agent = make_agent(config, env, policy_only=True)
+        try:
+            state = checkpoint.load(path)
+            _check_policy_matches(workdir, config, agent, state, path)
+            load_policy_state(agent, state)
+        except checkpoint.CheckpointError as e:
+            raise common.UserError(f"{path}: {e}") from None
+        return agent
+
+
+def _run_env(run: Run, perturbation, options: dict, level: float, seed: int):
+    return run.env(perturbation=perturbation, level=level, seed=seed, **options)
+
+
 def load_policy(workdir: str):
-    """The trained agent of a finished run (networks only), ready for ``act``."""
-    config = load_run_config(workdir)
-    path = policy_checkpoint(workdir)
-    if not os.path.exists(path):
-        if is_finished(workdir) and os.path.exists(latest_checkpoint(workdir)):
-            raise common.UserError(
-                f"{workdir} has no trained policy ({path}) although it finished training; "
-                f"launchers.train --workdir={workdir} --resume rebuilds it from "
-                f"{latest_checkpoint(workdir)}")
-        raise common.UserError(f"{workdir} has no trained policy ({path}); train it first")
-    env = make_env(config, seed=0)
-    agent = make_agent(config, env, policy_only=True)
-    try:
-        state = checkpoint.load(path)
-        _check_policy_matches(workdir, config, agent, state, path)
-        load_policy_state(agent, state)
-    except checkpoint.CheckpointError as e:
-        raise common.UserError(f"{path}: {e}") from None
-    return agent
+    """The trained agent of a finished run (``Run.open(workdir).policy()``)."""
+    return Run.open(workdir).policy()
 
 
 def check_trained_method(workdir: str, config, state, path: str) -> None:
@@ -518,14 +570,10 @@ def _check_policy_matches(workdir: str, config, agent, state, path: str) -> None
                                "trained on; " + restore)
 
 
-def _eval_env(task_config_json: str, perturbation, options: dict, level: float, seed: int):
-    config = config_from_json(json.loads(task_config_json))
-    return make_env(config, perturbation=perturbation, level=level, seed=seed, **options)
-
-
 def eval_env_factory(config, perturbation, **options):
-    """A picklable ``make_env(level, seed)`` for smerl_dmc.evaluation's worker processes."""
-    return functools.partial(_eval_env, json.dumps(config_to_json(config)), perturbation, options)
+    """A picklable ``make_env(level, seed)`` of ``config``'s task, for a config in hand that
+    is no run directory's yet (a training run's own evaluations): ``Run.env_factory``."""
+    return Run(None, config).env_factory(perturbation, **options)
 
 
 def perturbation_options(config, perturbation) -> dict:

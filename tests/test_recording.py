@@ -371,7 +371,7 @@ def test_launchers_record_writes_the_overlay_png_beside_the_rrd(tmp_path, monkey
 
     config = types.SimpleNamespace(task="nav2d", method="smerl", seed=0)
     monkeypatch.setattr(runs, "load_run_config", lambda wd: config)
-    monkeypatch.setattr(runs, "load_policy", lambda wd: ScriptedPolicy(2))
+    monkeypatch.setattr(runs.Run, "policy", lambda run: ScriptedPolicy(2))
     monkeypatch.setattr(runs, "make_env", lambda cfg, **kw: tasks.load("nav2d", **kw))
     out = record_launcher.record(str(tmp_path), "barrier", 0.1)
     assert out == str(tmp_path / "recordings" / "barrier_0.1.rrd")
