@@ -295,18 +295,24 @@ def check_choice(kind: str, value: str, valid) -> str:
     return value
 
 
-def main_with_errors(main: Callable[..., None], *, config_overrides: bool = False) -> None:
+def main_with_errors(main: Callable[..., None], *, config_overrides: bool = False,
+                     argv: list[str] | None = None) -> None:
     """``app.run`` with ``--config.X`` overrides and one-line user errors (exit code 2); every
     launcher takes flags only, so a positional argument is such an error.
 
     ``config_overrides``: whether this launcher takes overrides; it is then called as
     ``main(argv, overrides)`` (validating them is its job). A launcher that does not is called
-    as ``main(argv)``, and any ``--config.X`` is refused before it runs, naming the key."""
+    as ``main(argv)``, and any ``--config.X`` is refused before it runs, naming the key.
+    ``argv``: the command line (default ``sys.argv``); given, the flags are parsed and
+    ``main`` called in this process without absl's ``app.run`` (``run_in_process``)."""
+    in_process = argv is not None
+    argv = list(sys.argv if argv is None else argv)
     try:
-        argv, overrides = split_config_overrides(sys.argv)
+        argv, overrides = split_config_overrides(argv)
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    program = os.path.splitext(os.path.basename(argv[0]))[0]
 
     def wrapped(argv):
         try:
@@ -316,8 +322,7 @@ def main_with_errors(main: Callable[..., None], *, config_overrides: bool = Fals
                 main(argv, overrides)
                 return
             if overrides:
-                name = os.path.splitext(os.path.basename(sys.argv[0]))[0]
-                raise UserError(f"{name} takes no --config overrides (got --config."
+                raise UserError(f"{program} takes no --config overrides (got --config."
                                 f"{next(iter(overrides))}); use its flags")
             main(argv)
         except UserError as e:
@@ -342,7 +347,47 @@ def main_with_errors(main: Callable[..., None], *, config_overrides: bool = Fals
                   "directory's files are never half-written)", file=sys.stderr)
             sys.exit(1)
 
+    if in_process:
+        wrapped(parse_flags(argv))
+        return
     app.run(wrapped, argv=argv, flags_parser=parse_flags)
+
+
+def run_in_process(module: str, args: list[str]) -> tuple[int, str, str]:
+    """``python -m launchers.<module> *args`` in this process: ``(exit code, stdout, stderr)``.
+
+    The launcher's flags are defined for the call and removed after it, so calls of different
+    launchers (whose flags share names) follow one another in one process; its exit code is the
+    one the command would give (a ``SystemExit``'s; 0 when it returns). What its worker
+    processes print (a parallel evaluation's) goes to this process's own output, not into the
+    strings returned."""
+    import contextlib
+    import importlib
+    import inspect
+    import io
+
+    from absl import flags
+
+    launcher = importlib.import_module(f"launchers.{module}")
+    before = set(flags.FLAGS)
+    out, err = io.StringIO(), io.StringIO()
+    code = 0
+    try:
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            defined = launcher.define_flags()
+            if getattr(launcher, "FLAGS", None) is None:  # (sweep keeps define_flags' value)
+                launcher.FLAGS = defined
+            takes_overrides = len(inspect.signature(launcher.main).parameters) == 2
+            try:
+                main_with_errors(launcher.main, config_overrides=takes_overrides,
+                                 argv=[f"launchers/{module}.py", *args])
+            except SystemExit as e:
+                code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+    finally:
+        for name in set(flags.FLAGS) - before:
+            delattr(flags.FLAGS, name)
+        flags.FLAGS.unparse_flags()
+    return code, out.getvalue(), err.getvalue()
 
 
 def parse_flags(argv: list[str]) -> list[str]:

@@ -21,13 +21,21 @@ TINY = {
 TIMING = ("steps_per_second", "wall_time", "recent_return_wall")
 
 
-def launch(module, *args, config=None, check=True, timeout=600):
+def launch(module, *args, config=None, check=True, timeout=600, process=False):
+    """``python -m launchers.<module> *args --config.K=V...``: in this process
+    (``common.run_in_process``, the same flags, errors and exit codes without Python's start-up),
+    or with ``process`` as a real command (the smoke tests of the command line itself)."""
+    args = [*args, *[f"--config.{k}={v}" for k, v in (config or {}).items()]]
     cmd = [sys.executable, "-m", f"launchers.{module}", *args]
-    cmd += [f"--config.{k}={v}" for k, v in (config or {}).items()]
-    env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    if process:
+        env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1",
+                   PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        proc = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
+                              timeout=timeout)
+    else:
+        from launchers import common
+
+        proc = subprocess.CompletedProcess(cmd, *common.run_in_process(module, args))
     if check and proc.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
     return proc
@@ -39,12 +47,30 @@ def read_metrics(path):
     return [{k: v for k, v in r.items() if k not in TIMING} for r in rows]
 
 
+def test_a_launcher_in_this_process_answers_as_its_command_line(tmp_path):
+    """The in-process harness the other tests use gives the command's exit code and error
+    line, and leaves no flag behind for the next launcher."""
+    cases = [("train", ["--task=nav2d", "--method=sac", "--seed=0",
+                        f"--workdir={tmp_path}/a", "--config.agent.alpha=abc"]),
+             ("evaluate", [f"--workdir={tmp_path}/none", "--config.seed=1"]),
+             ("report", ["--runs=x", "--no_such_flag"]),
+             ("record", ["positional"])]
+    for module, args in cases:
+        real = launch(module, *args, check=False, process=True)
+        here = launch(module, *args, check=False)
+        assert here.returncode == real.returncode == 2, (module, real.stderr)
+        assert here.stderr.strip().splitlines()[-1] == real.stderr.strip().splitlines()[-1]
+    from absl import flags
+
+    assert "workdir" not in flags.FLAGS and "runs" not in flags.FLAGS
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
     root = tmp_path_factory.mktemp("runs")
     wd = str(root / "smerl-s0")
     launch("train", "--task=nav2d", "--method=smerl", "--seed=0", f"--workdir={wd}",
-           config={**TINY, "agent.r_sac": -10.0})
+           config={**TINY, "agent.r_sac": -10.0}, process=True)  # the command line, for real
     return wd
 
 

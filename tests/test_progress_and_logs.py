@@ -11,10 +11,9 @@ import json
 import os
 import random
 import re
-import subprocess
-import sys
 
 import pytest
+import test_launchers
 
 from launchers import progress
 from smerl_dmc import metrics
@@ -27,12 +26,9 @@ TINY = {"total_steps": 400, "checkpoint_every": 400, "log_every": 100, "r_sac_ep
 
 
 def launch(module, *args, config=None, timeout=600):
-    cmd = [sys.executable, "-m", f"launchers.{module}", *args]
-    cmd += [f"--config.{k}={v}" for k, v in (config or {}).items()]
-    env = dict(os.environ, MUJOCO_GL="disable", OMP_NUM_THREADS="1",
-               PYTHONPATH=ROOT + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    return subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True,
-                          timeout=timeout)
+    """The launcher in this process (test_launchers.launch: its output captured, its exit
+    code), not checked: ``check`` checks it."""
+    return test_launchers.launch(module, *args, config=config, check=False, timeout=timeout)
 
 
 def check(proc):

@@ -32,6 +32,10 @@ DEAD_PID = 99_999_999  # above Linux's pid_max (4194304): never a running proces
 
 
 def run_module(module, *args, preexec_fn=None, env=None, timeout=300):
+    """``python -m launchers.<module> *args``: a real process where the test needs one (a
+    ``preexec_fn`` limiting it, an environment of its own), otherwise in this process."""
+    if preexec_fn is None and env is None:
+        return launch(module, *args, check=False)
     return subprocess.run([sys.executable, "-m", f"launchers.{module}", *args], cwd=ROOT,
                           env=env or ENV, capture_output=True, text=True, timeout=timeout,
                           preexec_fn=preexec_fn)
