@@ -3,6 +3,10 @@
     python -m benchmarks.selection_budget --runs_root results/nav2d_paper \\
         --out results/selection_budget --figure docs/img/selection_budget.png --workers 2
 
+Resumable: each finished (run, condition) pair is kept in ``OUT/jobs/`` (with the commit and
+the grid that made it) until every pair is done and ``selection_budget.json`` is written; the
+same command run again rolls out only the pairs left.
+
 For every run (``RUNS``), evaluation condition and level, every strategy of
 ``smerl_dmc.evaluation.select_with_budget`` chooses a latent at every budget of ``BUDGETS``
 (selection episodes in all), and the chosen latent is scored. The grid (strategies, budgets,
@@ -379,6 +383,48 @@ def write(record: dict, out: str, figure_path: str) -> None:
     print(table(record["summary"]))
 
 
+def job_path(jobs_dir: str, run: str, condition: str) -> str:
+    return os.path.join(jobs_dir, f"{run}.{condition}.json")
+
+
+def save_job(jobs_dir: str, runs_root: str, job: dict) -> None:
+    """One finished (run, condition) pair, written at once (temp file, rename) with the code
+    and the grid that made it, so that an interrupted benchmark resumes where it stopped."""
+    from launchers import runs
+    from smerl_dmc import files
+
+    code = runs.code_version()
+    job["code"] = (code["commit"] or "unrecorded") + ("+dirty" if code["dirty"] else "")
+    os.makedirs(jobs_dir, exist_ok=True)
+    with files.atomic_open(job_path(jobs_dir, job["run"], job["condition"]), "w") as f:
+        json.dump({"grid": grid_key(runs_root), "job": job}, f)
+
+
+def grid_key(runs_root: str) -> dict:
+    """What a finished pair's numbers depend on besides its run and condition."""
+    return {"runs": os.path.basename(os.path.normpath(runs_root)), "strategies": list(STRATEGIES),
+            "budgets": list(BUDGETS), "ucb_c": UCB_C, "modes": list(MODES),
+            "n_select": N_SELECT, "n_report": N_REPORT, "oracle_episodes": ORACLE_EPISODES,
+            "chunk": CHUNK, "noise_offset": NOISE_OFFSET}
+
+
+def load_finished_jobs(jobs_dir: str, runs_root: str, todo) -> list[dict]:
+    """The pairs of ``todo`` an earlier invocation finished (``save_job``); a file made with
+    another grid is refused in one line (delete it to roll the pair out again)."""
+    out = []
+    for run, condition in todo:
+        path = job_path(jobs_dir, run, condition)
+        if not os.path.exists(path):
+            continue
+        with open(path) as f:
+            saved = json.load(f)
+        if saved.get("grid") != grid_key(runs_root):
+            raise SystemExit(f"error: {path} was made with another grid ({saved.get('grid')}); "
+                             "delete it to roll the pair out again")
+        out.append(saved["job"])
+    return out
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--runs_root", default="results/nav2d_paper")
@@ -387,6 +433,9 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--runs", default=",".join(RUNS))
     parser.add_argument("--conditions", default=",".join(CONDITIONS))
+    parser.add_argument("--jobs_dir", default=None,
+                        help="where each finished (run, condition) pair is kept until all are "
+                             "(default: OUT/jobs); an interrupted run resumes from it")
     parser.add_argument("--from_json", default=None,
                         help="a selection_budget.json written before: summarise its episodes "
                              "again (tables, CIs, figure) into --out and --figure, rolling "
@@ -402,12 +451,19 @@ def main() -> int:
         return 0
     t0 = time.perf_counter()
     todo = [(r, c) for r in args.runs.split(",") for c in args.conditions.split(",")]
-    jobs = []
+    jobs_dir = args.jobs_dir or os.path.join(args.out, "jobs")
+    jobs = load_finished_jobs(jobs_dir, args.runs_root, todo)
+    left = [(r, c) for r, c in todo if (r, c) not in {(j["run"], j["condition"]) for j in jobs}]
+    if jobs:
+        print(f"[selection_budget] {len(jobs)}/{len(todo)} (run, condition) pairs finished "
+              f"before, read from {jobs_dir}; {len(left)} to roll out", file=sys.stderr,
+              flush=True)
     ctx = multiprocessing.get_context("spawn")
     with futures.ProcessPoolExecutor(max(1, args.workers), mp_context=ctx) as pool:
-        running = {pool.submit(evaluate_job, args.runs_root, r, c): (r, c) for r, c in todo}
-        for done, job in enumerate(futures.as_completed(running), start=1):
+        running = {pool.submit(evaluate_job, args.runs_root, r, c): (r, c) for r, c in left}
+        for done, job in enumerate(futures.as_completed(running), start=len(jobs) + 1):
             result = job.result()
+            save_job(jobs_dir, args.runs_root, result)
             jobs.append(result)
             print(f"[selection_budget] {result['run']} {result['condition']}: "
                   f"{len(result['levels'])} levels, {result['env_steps']} env steps, "
@@ -427,10 +483,17 @@ def main() -> int:
         "committed_exhaustive_25_matches": {"levels": len(matches), "equal": int(sum(matches))},
         "summary": summary,
         "jobs": jobs,
-        "wall_seconds": wall,
+        "wall_seconds": wall,  # (this invocation's; the jobs' own seconds are in each job)
         "env_steps": int(sum(j["env_steps"] for j in jobs)),
+        "code": sorted({j.get("code", "unrecorded") for j in jobs}),
     }
     write(record, args.out, args.figure)
+    for r, c in todo:  # every pair is in selection_budget.json now
+        path = job_path(jobs_dir, r, c)
+        if os.path.exists(path):
+            os.unlink(path)
+    if os.path.isdir(jobs_dir) and not os.listdir(jobs_dir):
+        os.rmdir(jobs_dir)
     print(f"exhaustive B=25 = committed eval files at {sum(matches)}/{len(matches)} levels; "
           f"{record['env_steps']} env steps, wall {wall:.0f}s", file=sys.stderr)
     return 0
