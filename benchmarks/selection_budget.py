@@ -458,8 +458,14 @@ def main() -> int:
         print(f"[selection_budget] {len(jobs)}/{len(todo)} (run, condition) pairs finished "
               f"before, read from {jobs_dir}; {len(left)} to roll out", file=sys.stderr,
               flush=True)
+    from smerl_dmc import processes
+
     ctx = multiprocessing.get_context("spawn")
-    with futures.ProcessPoolExecutor(max(1, args.workers), mp_context=ctx) as pool:
+    # each worker ends with this process: a killed benchmark leaves no worker rolling out a
+    # pair for nobody
+    with futures.ProcessPoolExecutor(max(1, args.workers), mp_context=ctx,
+                                     initializer=processes.die_with_parent,
+                                     initargs=(os.getpid(),)) as pool:
         running = {pool.submit(evaluate_job, args.runs_root, r, c): (r, c) for r, c in left}
         for done, job in enumerate(futures.as_completed(running), start=len(jobs) + 1):
             result = job.result()
