@@ -66,43 +66,28 @@ def split_config_overrides(argv: list[str]) -> tuple[list[str], dict[str, str]]:
 
 
 def _parse_value(text: str, current, key: str):
-    if isinstance(current, bool):
-        low = text.lower()
-        if low in ("1", "true", "yes"):
-            return True
-        if low in ("0", "false", "no"):
-            return False
-        raise UserError(f"config.{key} is a bool; got {text!r}")
-    if isinstance(current, int):
-        try:
-            return int(text.replace("_", ""))
-        except ValueError:
-            try:
-                as_float = float(text)
-            except ValueError:
-                raise UserError(f"config.{key} is an int; got {text!r}") from None
-            if not as_float.is_integer():
-                raise UserError(f"config.{key} is an int; got {text!r}") from None
-            return int(as_float)
-    if isinstance(current, float):
-        try:
-            return float(text)
-        except ValueError:
-            raise UserError(f"config.{key} is a float; got {text!r}") from None
-    if isinstance(current, (tuple, list)):
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = [v for v in text.split(",") if v]
-        if not isinstance(value, (tuple, list)):
-            value = [value]
-        return type(current)(value)
+    """``text`` as a value of the kind of ``current`` (a setting's preset value), parsed like
+    an agent field of that kind (``smerl_dmc.fields.parse``); a setting that is None takes a
+    Python literal or the text."""
+    from smerl_dmc import fields
+
     if current is None:
         try:
             return ast.literal_eval(text)
         except (ValueError, SyntaxError):
             return text
-    return text
+    if isinstance(current, (tuple, list)):
+        first = type(current[0]) if current else str
+        kind = fields.Kind(first if first in (bool, int, float, str) else str, sequence=True)
+    elif isinstance(current, (bool, int, float)):
+        kind = fields.Kind(type(current))
+    else:
+        return text
+    try:
+        value = fields.parse(text, kind, key)
+    except ValueError as e:
+        raise UserError(str(e)) from None
+    return type(current)(value) if kind.sequence else value
 
 
 def apply_overrides(config, overrides: dict[str, str]):
