@@ -13,7 +13,9 @@ condition and per pair of methods X, Y:
   the same bootstrap CI;
 - the two-sided permutation test of the difference of means over relabellings of the seed labels
   (``report.permutation_test``: exact where there are at most ``report.PERMUTATION_EXACT_MAX``
-  relabellings, else 10,000 drawn ones);
+  relabellings, else 10,000 drawn ones), and that p adjusted by Holm's step-down method over
+  every (condition, pair) test of the analysis (the conditional ones aside), which holds the
+  family-wise error rate at the nominal level across the whole table;
 
 and, for a gated method (SMERL: its agent config has the gate on), how often its gate never
 opened (no training episode reached the threshold: the run trained as SAC-K), as k of n runs with
@@ -102,6 +104,18 @@ def gate_failures(records: Iterable[dict], task: str) -> dict:
     return out
 
 
+def holm(ps: Sequence[float]) -> list[float]:
+    """Holm's step-down adjusted p-values of ``ps`` (in their order): the i-th smallest p times
+    (m − i + 1), made non-decreasing in that order and capped at 1."""
+    ps = np.asarray(ps, float)
+    m = len(ps)
+    order = np.argsort(ps, kind="stable")
+    adjusted = np.maximum.accumulate(ps[order] * (m - np.arange(m)))
+    out = np.empty(m)
+    out[order] = np.minimum(adjusted, 1.0)
+    return [float(v) for v in out]
+
+
 def default_pairs(groups: Sequence[str]) -> list[tuple[str, str]]:
     """Every pair of groups, each once, in the groups' order."""
     return [(x, y) for i, x in enumerate(groups) for y in groups[i + 1:]]
@@ -114,8 +128,10 @@ def analyse(records: Iterable[dict], task: str, conditions: Sequence[str],
     ``{"task", "conditions", "groups" {gid: label}, "pairs", "gate" (``gate_failures``),
     "per_condition" {condition: {"scores" {gid: {"seeds", "scores"}}, "pairs" [entry],
     "conditional" [entry]}}, "aggs" {condition: report.aggregate}}``. An entry is
-    ``compare``'s dict with ``"x"`` and ``"y"``; ``conditional`` repeats a pair with the runs of
-    a gated side whose gate never opened left out, where there are such runs and others remain.
+    ``compare``'s dict with ``"x"`` and ``"y"`` (and, unconditional ones, ``"holm_p"``: its
+    permutation p adjusted over every condition's unconditional entries, ``holm``);
+    ``conditional`` repeats a pair with the runs of a gated side whose gate never opened left
+    out, where there are such runs and others remain.
     ``pairs`` default to every pair of the groups evaluated on every condition; a pair naming a
     group that has no runs evaluated on a condition raises ValueError naming it."""
     records = list(records)
@@ -148,6 +164,9 @@ def analyse(records: Iterable[dict], task: str, conditions: Sequence[str],
                     scores[x]["scores"][keep[x]], scores[y]["scores"][keep[y]],
                     reps=reps, seed=seed)})
         per_condition[c] = {"scores": scores, "pairs": entries, "conditional": conditional}
+    family = [e for c in conditions for e in per_condition[c]["pairs"]]
+    for e, p in zip(family, holm([e["permutation"]["p"] for e in family]), strict=True):
+        e["holm_p"] = p
     labels = {g: a["label"] for agg in aggs.values() for g, a in agg.items()}
     return {"task": task, "conditions": list(conditions), "groups": labels, "pairs": pairs,
             "gate": gate, "per_condition": per_condition, "aggs": aggs}
@@ -170,9 +189,11 @@ def _ci(lo: float, hi: float, fmt: str) -> str:
 def _row(e: dict, labels: dict) -> str:
     p = e["permutation"]
     how = "exact" if p["exact"] else f"{p['relabellings']} drawn"
+    holm_p = f"{e['holm_p']:.4f}" if "holm_p" in e else "—"
     return (f"| {labels[e['x']]} vs {labels[e['y']]} | {e['mean_x']:.1f} (n={e['n_x']}) | "
             f"{e['mean_y']:.1f} (n={e['n_y']}) | {e['diff']:+.1f} {_ci(*e['diff_ci'], '+.1f')} "
-            f"| {e['p_greater']:.3f} {_ci(*e['p_greater_ci'], '.3f')} | {p['p']:.4f} ({how}) |")
+            f"| {e['p_greater']:.3f} {_ci(*e['p_greater_ci'], '.3f')} | {p['p']:.4f} ({how}) "
+            f"| {holm_p} |")
 
 
 def markdown(result: dict) -> str:
@@ -183,7 +204,9 @@ def markdown(result: dict) -> str:
              "A run's score on a condition is its level-mean. Differences of means and "
              "P(X > Y) (ties half) carry percentile bootstrap 95% CIs resampling whole runs of "
              "each method; p is the two-sided permutation test of the difference of means over "
-             "relabellings of the seed labels.", ""]
+             "relabellings of the seed labels; Holm p is p adjusted by Holm's step-down "
+             "method over every unconditional row of every condition below (family-wise 5% "
+             "where it is below 0.05).", ""]
     if result["gate"]:
         lines += ["## Gate health", "",
                   "| method | gate never opened | rate [Clopper-Pearson 95%] |", "|---|---|---|"]
@@ -202,7 +225,7 @@ def markdown(result: dict) -> str:
                                                                    strict=True))
             lines.append(f"- {labels[g]}: {cells}")
         header = ["", "| X vs Y | mean X | mean Y | X − Y [95% CI] | P(X > Y) [95% CI] | "
-                  "permutation p |", "|---|---|---|---|---|---|"]
+                  "permutation p | Holm p |", "|---|---|---|---|---|---|---|"]
         lines += header + [_row(e, labels) for e in pc["pairs"]]
         tests += [(e["n_x"], e["n_y"], e["permutation"]) for e in pc["pairs"]]
         if pc["conditional"]:

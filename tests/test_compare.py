@@ -43,6 +43,14 @@ def test_one_run_on_a_side_has_no_interval():
         comparison.compare([], [1.0])
 
 
+def test_holm_adjusts_step_down_and_keeps_the_order():
+    # sorted 0.01, 0.02, 0.04, 0.5 -> x4, x3, x2, x1 = 0.04, 0.06, 0.08, 0.5
+    assert comparison.holm([0.04, 0.5, 0.01, 0.02]) == pytest.approx([0.08, 0.5, 0.04, 0.06])
+    # monotone: a larger p never gets a smaller adjusted p; capped at 1
+    assert comparison.holm([0.03, 0.02, 0.9]) == pytest.approx([0.06, 0.06, 0.9])
+    assert comparison.holm([0.6, 0.7]) == pytest.approx([1.0, 1.0])
+
+
 def test_clopper_pearson_at_its_closed_forms():
     # k = 0: [0, 1 - (alpha/2)^(1/n)]; k = n: [(alpha/2)^(1/n), 1]
     for n in (3, 10):
@@ -74,6 +82,9 @@ def test_the_committed_dm_grid_compared(tmp_path):
     first = pc["pairs"][0]
     assert (first["x"], first["y"]) == ("smerl", "sac")
     assert first["diff"] == pytest.approx(np.mean(smerl) - np.mean(sac))
+    ps = [e["permutation"]["p"] for e in pc["pairs"]]
+    assert [e["holm_p"] for e in pc["pairs"]] == pytest.approx(comparison.holm(ps))
+    assert all("holm_p" not in e for e in pc["conditional"])
     gate = result["gate"]["smerl"]
     assert gate["never_opened"] == [2] and gate["runs"] == [0, 1, 2]
     assert gate["ci"] == pytest.approx(comparison.clopper_pearson(1, 3))
