@@ -228,6 +228,8 @@ def summarise(jobs: list[dict]) -> dict:
                         "budget": budget, "levels": len(items),
                         "reported_return": float(np.mean(rep)),
                         "regret": float(np.mean(reg)), "regret_max": float(np.max(reg)),
+                        "regret_per_run": [{"run": r["run"], "regret": r["value"]}
+                                           for r in run_values(method_jobs, reg)],
                         "optimal_fraction": float(np.mean(opt)),
                         "reported_minus_exhaustive": float(np.mean(diff)),
                         "won_vs_exhaustive": int(won), "lost_vs_exhaustive": int(lost),
@@ -351,8 +353,12 @@ def figure(summary: dict, path: str, title: str) -> None:
         for c, (method, name) in enumerate(methods):
             ax = axes[r][c]
             for strategy, marker in zip(STRATEGIES, "osd", strict=True):
-                ys = [summary[f"{mode}/{method}/{strategy}-{b}"]["regret"] for b in BUDGETS]
-                ax.plot(BUDGETS, ys, marker=marker, label=strategy)
+                cells = [summary[f"{mode}/{method}/{strategy}-{b}"] for b in BUDGETS]
+                (line,) = ax.plot(BUDGETS, [c["regret"] for c in cells], marker=marker,
+                                  label=strategy, linewidth=2.2, zorder=3)
+                for i in range(len(cells[0].get("regret_per_run", []))):  # each run, thin
+                    ax.plot(BUDGETS, [c["regret_per_run"][i]["regret"] for c in cells],
+                            color=line.get_color(), linewidth=0.7, alpha=0.5, zorder=2)
             ax.set_title(f"{name}, {mode} episodes", fontsize=10)
             ax.set_xticks(BUDGETS)
             ax.grid(alpha=0.3)
@@ -360,6 +366,7 @@ def figure(summary: dict, path: str, title: str) -> None:
                 ax.set_xlabel("selection budget B (episodes, K = 5 latents)")
             if c == 0:
                 ax.set_ylabel("mean regret (return)")
+    axes[0][0].plot([], [], color="0.4", linewidth=0.7, label="thin: each run; bold: mean")
     axes[0][0].legend()
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
