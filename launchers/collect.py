@@ -4,13 +4,14 @@
 
 Per finished run directory (one holding ``final.json``) under ``--root``: ``config.json``,
 ``final.json``, ``code.json``, ``metrics.csv`` (gzip-compressed to ``metrics.csv.gz``; the report
-reads either), ``eval/*.json``, ``checkpoints/policy.pt`` (the trained networks: enough to
-evaluate, record or report again without retraining) and ``recordings/*.paths.npz`` (the report's
-path figures). Never the training checkpoint ``latest.pt`` (it holds the replay buffer), TensorBoard
-events or ``.rrd`` recordings. From the root itself: ``r_sac.json``, ``reproduce.json``,
-``sweep.json``, ``logs/`` (but not an unfinished or incomplete run's logs) and ``report/``.
-Unfinished runs are skipped and named. Files are copied only when new or changed, so collecting
-again as more runs finish is cheap.
+reads either; a run that holds ``metrics.csv.gz`` already, a collected run put back into a root to
+continue a grid beside it, has it copied as it is), ``eval/*.json``, ``checkpoints/policy.pt`` (the
+trained networks: enough to evaluate, record or report again without retraining) and
+``recordings/*.paths.npz`` (the report's path figures). Never the training checkpoint ``latest.pt``
+(it holds the replay buffer), TensorBoard events or ``.rrd`` recordings. From the root itself:
+``r_sac.json``, ``reproduce.json``, ``sweep.json``, ``logs/`` (but not an unfinished or incomplete
+run's logs) and ``report/``. Unfinished runs are skipped and named. Files are copied only when new
+or changed, so collecting again as more runs finish is cheap.
 
 A run's ``final.json`` is copied last, after every other file of the run: a collected run that
 has it is whole (a full disk mid-copy leaves a run without ``final.json``, which nothing takes for
@@ -70,10 +71,20 @@ def _gzip(src: str, dst: str) -> bool:
     return True
 
 
+def _metrics(run: str) -> str | None:
+    """The run's metrics file: ``metrics.csv``, else the ``metrics.csv.gz`` of a run collected
+    before; None where it has neither."""
+    for name in ("metrics.csv", "metrics.csv.gz"):
+        if os.path.isfile(os.path.join(run, name)):
+            return os.path.join(run, name)
+    return None
+
+
 def incomplete(run: str) -> str | None:
     """What a finished run directory (one with ``final.json``) lacks to be collected, with what
     to do; None when it is whole."""
-    missing = [rel for rel in REQUIRED if not os.path.isfile(os.path.join(run, rel))]
+    missing = [rel for rel in REQUIRED if not (
+        _metrics(run) if rel == "metrics.csv" else os.path.isfile(os.path.join(run, rel)))]
     if missing:
         verb = "is" if len(missing) == 1 else "are"
         what = f"final.json is there but {', '.join(missing)} {verb} missing"
@@ -127,7 +138,9 @@ def collect(root: str, out: str) -> dict:
             for src in sorted(glob.glob(os.path.join(run, pattern))):
                 copied += _copy(src, os.path.join(dst, os.path.relpath(src, run)))
         os.makedirs(dst, exist_ok=True)
-        copied += _gzip(os.path.join(run, "metrics.csv"), os.path.join(dst, "metrics.csv.gz"))
+        metrics = _metrics(run)
+        copied += (_copy if metrics.endswith(".gz") else _gzip)(
+            metrics, os.path.join(dst, "metrics.csv.gz"))
         # last: a collected run with final.json holds every other file
         copied += _copy(os.path.join(run, "final.json"), os.path.join(dst, "final.json"))
     for rel in ROOT_FILES:

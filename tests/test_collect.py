@@ -54,3 +54,25 @@ def test_collect_copies_what_a_result_needs_and_nothing_else(tmp_path):
     assert run["training"]["latents"][0]["mean_return"] == -7.5
     with pytest.raises(common.UserError, match="differ"):
         collect.collect(str(root), str(root))
+
+
+def test_a_collected_run_put_back_into_a_root_is_collected_as_it_is(tmp_path):
+    """A grid continued beside runs collected before (their metrics already compressed) collects
+    them again: the compressed metrics are copied byte for byte, nothing is named incomplete."""
+    first = tmp_path / "first"
+    _run(first, "sac-s0")
+    results = tmp_path / "results"
+    collect.collect(str(first), str(results))
+    root = tmp_path / "runs"  # a new root seeded with the collected run
+    root.mkdir()
+    os.rename(results / "sac-s0", root / "sac-s0")
+    assert not (root / "sac-s0" / "metrics.csv").exists()
+    out = tmp_path / "again"
+    got = collect.collect(str(root), str(out))
+    assert got["finished"] == ["sac-s0"] and got["incomplete"] == {}
+    assert (out / "sac-s0" / "metrics.csv.gz").read_bytes() == \
+        (root / "sac-s0" / "metrics.csv.gz").read_bytes()
+    # a run with neither metrics file is still incomplete
+    (root / "sac-s0" / "metrics.csv.gz").unlink()
+    got = collect.collect(str(root), str(tmp_path / "third"))
+    assert "metrics.csv is missing" in got["incomplete"]["sac-s0"]
