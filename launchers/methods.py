@@ -54,7 +54,8 @@ _TABLE = (  # labels and markers of the official plotting script; SMERL black an
     # (agents/domino.py)
     Method("domino", "DOMiNO", dict(marker="v", color="tab:purple"), paper=False),
     # the paper trains RARL for 5x the env steps of SAC
-    Method("rarl", "RARL", dict(marker="s"), budget_factor=5),
+    # RARL's protagonist is one policy: no per-latent tables
+    Method("rarl", "RARL", dict(marker="s"), budget_factor=5, latent_tables=False),
 )
 METHODS: dict[str, Method] = {m.name: m for m in _TABLE}
 ALL_METHODS: tuple[str, ...] = tuple(METHODS)

@@ -257,6 +257,8 @@ def test_the_method_registry_is_the_one_list_of_methods():
         assert c.method == c.agent.method == name
         assert c.total_steps == configs.BUDGETS["nav2d"] * method.budget_factor
         assert method.family == agents.family(name) and method.label
+        # per-latent tables for the methods that train several policies, none for one policy
+        assert method.latent_tables == (c.agent.get("num_latents", 1) > 1), name
     assert methods.get("rarl").budget_factor == 5 and methods.get("smerl").budget_factor == 1
     with pytest.raises(ValueError, match="unknown method 'ppo'"):
         methods.get("ppo")
