@@ -44,19 +44,7 @@ def make(run_dirs, out: str, *, pairs=None, conditions=None,
          reps: int = comparison.BOOTSTRAP_REPS) -> dict:
     """Loads the runs, analyses them (``comparison.analyse``) and writes the files into ``out``;
     returns the analysis."""
-    if reps < 1:
-        raise common.UserError(f"--bootstrap_reps={reps} is out of range (at least 1)")
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise common.UserError(f"--out {out} exists and is not a directory")
-    try:
-        files.check_output_dir(out)
-    except files.NotADirectory as e:
-        raise common.UserError(f"--out: {e}") from None
-    records = []
-    for d in run_dirs:
-        common.read_run_config(d)
-        report_launcher.check_run_files(d)
-        records.append(report_launcher.load_run(d))
+    records = report_launcher.load_runs_for(run_dirs, out, reps)
     task_names = sorted({r["task"] for r in records})
     if len(task_names) != 1:
         raise common.UserError(f"--runs hold runs of {', '.join(task_names)}; compare the runs "

@@ -111,16 +111,16 @@ def output_lock(out: str):
                           "end, or choose another --out"))
 
 
-def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
-    """Loads the runs and writes the report; ``conditions`` (names) restricts it to those
-    evaluation conditions, each of which some run must hold. ``out`` is checked writable
-    before anything is loaded, and locked (``output_lock``) while the report is written;
-    ``report.md`` is written last, atomically (every file is: an OSError names it)."""
+def load_runs_for(run_dirs, out: str, reps: int) -> list[dict]:
+    """The runs' records (``load_run``) for an analysis that writes into ``out`` with ``reps``
+    bootstrap resamples; refuses, in one line each, a ``reps`` below 1, an ``out`` that is not a
+    writable directory (checked first: a read-only --out fails now, not after the statistics),
+    a directory that is not a run, and a run whose JSON files do not parse."""
     if reps < 1:
         raise common.UserError(f"--bootstrap_reps={reps} is out of range (at least 1)")
     if os.path.exists(out) and not os.path.isdir(out):
         raise common.UserError(f"--out {out} exists and is not a directory")
-    try:  # before the work: a read-only --out fails now, not after the statistics
+    try:
         files.check_output_dir(out)
     except files.NotADirectory as e:
         raise common.UserError(f"--out: {e}") from None
@@ -129,6 +129,15 @@ def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
         common.read_run_config(d)  # refuses foreign directories with one clear line
         check_run_files(d)
         records.append(load_run(d))
+    return records
+
+
+def make(run_dirs, out: str, *, reps: int = 2000, conditions=None) -> dict:
+    """Loads the runs and writes the report; ``conditions`` (names) restricts it to those
+    evaluation conditions, each of which some run must hold. ``out`` is checked writable
+    before anything is loaded, and locked (``output_lock``) while the report is written;
+    ``report.md`` is written last, atomically (every file is: an OSError names it)."""
+    records = load_runs_for(run_dirs, out, reps)
     if conditions:
         held = {c for r in records for c in r["evals"]}
         missing = [c for c in conditions if c not in held]
