@@ -89,18 +89,23 @@ def cell(aggregate: dict, featured: str = "smerl", *, reps: int = BOOTSTRAP_REPS
         "levels": len(aggregate["levels"]),
         "mean_rank": float(me["mean_rank"]),
         "level_mean": {"mean": float(me["level_mean"]["mean"]),
-                       "ci95": [float(x) for x in me["level_mean"]["ci95"]],
+                       "ci95": _interval(me["level_mean"]["ci95"]),
                        "per_seed": [float(x) for x in me["level_mean"]["per_seed"]]},
         "level_mean_rank": level_mean_rank([g["level_mean"]["per_seed"] for g in groups], k,
                                            reps=reps),
         "improvement": [{"over": g["id"], "label": g["label"],
-                         "point": poi[g["id"]]["point"], "ci95": poi[g["id"]]["ci95"],
+                         "point": poi[g["id"]]["point"], "ci95": _interval(poi[g["id"]]["ci95"]),
                          "p": poi[g["id"]]["permutation"]["p"],
                          "exact": poi[g["id"]]["permutation"]["exact"]}
                         for g in groups if g["id"] != featured and g["id"] in poi],
         "gate_never_opened": len(me.get("gate_never_opened") or []),
         "gated_runs": len(gate) if gate else 0,
     }
+
+
+def _interval(ci) -> list[float]:
+    """A report's CI as [lo, hi]; [nan, nan] where it has none (a group with one run)."""
+    return [float("nan")] * 2 if ci is None else [float(x) for x in ci]
 
 
 def _ci(ci, fmt: str) -> str:

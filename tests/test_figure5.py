@@ -101,3 +101,22 @@ def test_the_command_line_writes_the_table_and_refuses_missing_flags(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert "| cheetah_goal | obstacle | 3 |" in proc.stdout
     assert "1 of 1 cells" in proc.stderr and (tmp_path / "figure5.md").exists()
+
+
+def test_a_cell_of_one_run_per_method_has_no_intervals():
+    def group(gid, x):
+        return {"id": gid, "label": gid, "seeds": [0], "mean_rank": 1.0,
+                "level_mean": {"per_seed": [x], "mean": x, "ci95": None}, "gate": [],
+                "gate_never_opened": []}
+
+    agg = {"levels": [0, 1], "groups": [group("smerl", 2.0), group("sac", 1.0)],
+           "rliable": {"probability_of_improvement": [
+               {"x": "smerl", "y": "sac", "point": 1.0, "ci95": None,
+                "permutation": {"p": 1.0, "exact": True}}]}}
+    c = figure5.cell(agg, "smerl", reps=100)
+    assert c["level_mean_rank"]["point"] == 1.0
+    assert all(math.isnan(x) for x in c["level_mean_rank"]["ci95"] + c["level_mean"]["ci95"]
+               + c["improvement"][0]["ci95"])
+    row = [r for r in figure5.markdown({("hopper_velocity", "motor"): c}).splitlines()
+           if r.startswith("| hopper_velocity | motor")][0]
+    assert row == "| hopper_velocity | motor | 1 | 1.00 of 2 | 1.0 | 1.00 (1.00) | - |"
