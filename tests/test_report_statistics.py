@@ -282,24 +282,33 @@ def test_robustness_curves_draw_each_run_thin_beside_the_bold_mean():
                                 for r in runs)
 
 
-def test_the_committed_cheetah_run_whose_gate_never_opened_is_found():
-    """results/cheetah_goal's SMERL seed 2: its best training episode (−60.3) stayed below the
-    threshold (−46.2); seeds 0 and 1 opened the gate."""
+@pytest.mark.parametrize("grid, robot, shut, threshold", [
+    ("cheetah_goal_dm", "dm", 2, -46.229),   # dm_control's cheetah: seed 2's best episode -60.3
+    ("cheetah_goal", "gym", 1, -113.133),    # Gym's half_cheetah: seed 1 never reached it
+])
+def test_the_committed_cheetah_run_whose_gate_never_opened_is_found(grid, robot, shut,
+                                                                    threshold):
+    """The committed cheetah_goal SMERL grids (200k steps, alpha 10, eps 0.1 |R_SAC|): the run
+    whose best training episode stayed below the threshold is found as gate-never-opened, and
+    the other seeds opened the gate."""
     found = {}
-    for cfg_path in glob.glob(os.path.join(REPO, "results", "*", "*", "config.json")):
+    for cfg_path in sorted(glob.glob(os.path.join(REPO, "results", grid, "smerl-s*",
+                                                  "config.json"))):
         cfg = json.load(open(cfg_path))
         if cfg.get("task") == "cheetah_goal" and cfg.get("method") == "smerl" \
                 and cfg.get("total_steps") == 200_000 and not cfg["agent"].get("lagrange") \
-                and cfg["agent"].get("alpha") == 10.0 and cfg["agent"].get("eps_fraction") == 0.1:
-            found.setdefault(cfg["seed"], os.path.dirname(cfg_path))
-    if 2 not in found:
-        pytest.skip("the committed cheetah_goal SMERL runs are not in this checkout")
+                and cfg["agent"].get("alpha") == 10.0 and cfg["agent"].get("eps_fraction") == 0.1 \
+                and (cfg.get("env") or {}).get("robot", "dm") == robot:
+            found[cfg["seed"]] = os.path.dirname(cfg_path)
+    if shut not in found:
+        pytest.skip(f"the committed {grid} SMERL runs are not in this checkout")
     runs = {s: report.load_run(d) for s, d in found.items() if s in (0, 1, 2)}
-    assert report.gate_never_opened(runs[2])
-    assert runs[2]["training"]["gate"]["over_all"] == 0.0
-    assert runs[2]["training"]["gate"]["threshold"] == pytest.approx(-46.229, abs=1e-3)
-    assert not report.gate_never_opened(runs[0]) and not report.gate_never_opened(runs[1])
-    assert runs[1]["training"]["gate"]["over_last"] > runs[0]["training"]["gate"]["over_last"]
+    assert report.gate_never_opened(runs[shut])
+    assert runs[shut]["training"]["gate"]["over_all"] == 0.0
+    assert runs[shut]["training"]["gate"]["threshold"] == pytest.approx(threshold, abs=1e-3)
+    for seed, run in runs.items():
+        if seed != shut:
+            assert not report.gate_never_opened(run) and run["training"]["gate"]["over_all"] > 0
 
 
 def test_each_methods_training_episode_length_is_reported_beside_its_results(tmp_path):
