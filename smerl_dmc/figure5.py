@@ -5,8 +5,8 @@ Hopper-Velocity) and perturbation (obstacle, force, motor failure): nine cells. 
 reads each cell from the ``aggregate_<task>_<condition>.json`` that ``launchers.report`` writes
 and puts, per cell:
 
-- SMERL's **mean rank** over the condition's levels (the paper's Table 4 measure: at each level
-  the methods are ranked by their mean reported return, 1 = best), of the number of methods;
+- SMERL's **mean rank** over the condition's levels (at each level the methods are ranked by
+  their mean reported return, 1 = best), of the number of methods;
 - the **rank of SMERL's level-mean** among the methods' level-means (a run's level-mean is the
   mean over the levels of its reported return; a method's is the mean of its runs'), with a
   percentile bootstrap 95% interval that resamples whole runs of every method independently
@@ -36,13 +36,13 @@ CONDITIONS = ("obstacle", "force_constant", "motor")  # Figure 5's columns, the 
 INTRO = """# Figure 5 as a table: SMERL in every (task, condition) cell
 
 Per cell: SMERL's mean rank over the condition's levels (at each level the methods ranked by
-their mean reported return, 1 = best; the paper's Table 4 measure); the rank of SMERL's
-level-mean among the methods' (a run's level-mean is the mean over the levels of its reported
-return), with a 95% bootstrap interval resampling whole runs of every method; SMERL's
-probability of improvement over each method, P(a SMERL run's level-mean > the other's), with its
-95% bootstrap interval over runs and, in parentheses, the exact two-sided permutation p over
-seed labels (with 3 runs against 3 the smallest possible p is 0.10); and how many SMERL runs'
-gate never opened (such a run trained as SAC-K; it stays in every number).
+their mean reported return, 1 = best); the rank of SMERL's level-mean among the methods' (a
+run's level-mean is the mean over the levels of its reported return), with a 95% bootstrap
+interval resampling whole runs of every method; SMERL's probability of improvement over each
+method, P(a SMERL run's level-mean > the other's), with its 95% bootstrap interval over runs
+and, in parentheses, the exact two-sided permutation p over seed labels (with 3 runs against 3
+the smallest possible p is 0.10); and how many SMERL runs' gate never opened (such a run
+trained as SAC-K; it stays in every number).
 """
 
 
