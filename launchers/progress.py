@@ -204,6 +204,11 @@ class GridMonitor:
             if is_done and total is not None:
                 steps = total
             finished += is_done
+            if steps is not None and steps < it["start"]:
+                # The run resumed from a checkpoint older than its last metrics row (a grid
+                # restarted after a stop rewinds metrics.csv to the checkpoint): the steps after
+                # the checkpoint are retrained, so the stage's rate counts from there.
+                it["start"] = steps
             if total is None:
                 known = False
             else:

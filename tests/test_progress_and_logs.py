@@ -90,6 +90,37 @@ def test_metrics_progress_reads_the_last_complete_row(tmp_path):
     assert progress.metrics_progress(str(tmp_path / "nothing")) == (None, None)
 
 
+def _write_metrics(workdir, steps):
+    with open(workdir / "metrics.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["row", "episode", "env_steps", "task_return", "steps_per_second"])
+        for i, n in enumerate(steps, 1):
+            w.writerow(["episode", i, n, -1.0, 100.0])
+
+
+def test_a_run_resumed_from_an_older_checkpoint_never_gives_a_negative_stage_rate(tmp_path):
+    # A grid restarted after a stop: the run's metrics.csv reached 800 steps, but its checkpoint
+    # holds 500, so training rewinds metrics.csv to 500 and retrains from there.
+    from launchers import grid
+
+    workdir = tmp_path / "sac-s1"
+    workdir.mkdir()
+    (workdir / "config.json").write_text(json.dumps({"total_steps": 1000}))
+    _write_metrics(workdir, [100, 200, 500, 800])
+    run = grid.Run(name="sac-s1", task="nav2d", method="sac", seed=1, point={}, overrides={},
+                   workdir=str(workdir))
+    out = io.StringIO()
+    monitor = progress.GridMonitor("train", [run], every=None, out=out)
+    _write_metrics(workdir, [100, 200, 500])
+    monitor.report()
+    _write_metrics(workdir, [100, 200, 500, 600])
+    monitor.report()
+    rates = [float(m) for m in re.findall(r"; (-?[\d.]+) steps/s in all", out.getvalue())]
+    assert len(rates) == 2, out.getvalue()
+    assert rates[0] == 0.0 and rates[1] > 0.0, out.getvalue()
+    assert "500/1000 env steps (50%)" in out.getvalue()
+
+
 def test_tensorboard_log_writes_latent_returns_and_the_gate_share(tmp_path):
     rows = [{"episode": i + 1, "env_steps": 100 * (i + 1), "latent": i % 3,
              "task_return": float(-i), "gate_open": i % 4 == 0, "critic_loss": float("nan")}
