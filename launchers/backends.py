@@ -1,7 +1,7 @@
 """Where the commands of a grid of runs run: ``LocalBackend`` (a process pool on this machine)
 or ``RayBackend`` (one Ray task per command, on a cluster or a local Ray). Both run the very same
 command lines, each under ``launchers.with_parent`` (it dies with the process that started it),
-so their outputs are the same."""
+so their outputs are the same; both start a job's ``then`` jobs once it has succeeded."""
 
 from __future__ import annotations
 
@@ -31,10 +31,10 @@ class LocalBackend:
 
     def run(self, jobs: list[pool.Job]) -> None:
         pid = os.getpid()
-        wrapped = [pool.Job(j.name, die_with_parent(j.argv, pid), j.log) for j in jobs]
+        wrapped = [pool.wrapped(j, lambda argv: die_with_parent(argv, pid)) for j in jobs]
         pool.run_jobs(wrapped, parallel=self.parallel)
         for job, done in zip(jobs, wrapped, strict=True):
-            job.returncode, job.seconds = done.returncode, done.seconds
+            pool.copy_results(done, job)
 
     def close(self) -> None:
         pass
@@ -106,10 +106,14 @@ class RayBackend:
     def run(self, jobs: list[pool.Job]) -> None:
         ray = self.ray
         refs = {}
-        for job in jobs:
+
+        def submit(job: pool.Job) -> None:
             argv = die_with_parent(job.argv, 0)
             refs[self.remote.remote(argv, os.path.abspath(job.log), self.env_overlay)] = job
             print(f"  submitted {job.name} (log: {job.log})", file=sys.stderr, flush=True)
+
+        for job in jobs:
+            submit(job)
         try:
             while refs:
                 done, _ = ray.wait(list(refs), num_returns=1)
@@ -127,6 +131,9 @@ class RayBackend:
                               else f"FAILED (exit {job.returncode}; see {job.log})")
                     print(f"  {status}: {job.name} in {job.seconds:.0f}s on {host}",
                           file=sys.stderr, flush=True)
+                    if job.returncode == 0:
+                        for follow in job.then:
+                            submit(follow)
         except BaseException:
             for ref in refs:
                 ray.cancel(ref, force=True)

@@ -1,7 +1,9 @@
 """Run launcher commands as subprocesses, at most ``parallel`` at a time (one torch thread each).
 
 One failing command is reported and does not stop the others. Each command's stdout/stderr goes
-to its own log file; a line is printed as each one starts and ends.
+to its own log file; a line is printed as each one starts and ends. A job's ``then`` jobs (a run's
+evaluations after its training) start once it has succeeded, ahead of the jobs still waiting, so
+that a finished run's results come while the rest of the grid trains.
 """
 
 from __future__ import annotations
@@ -20,6 +22,19 @@ class Job:
     log: str
     returncode: int | None = None
     seconds: float = 0.0
+    then: list[Job] = dataclasses.field(default_factory=list)  # run after it, if it succeeds
+
+
+def wrapped(job: Job, wrap) -> Job:
+    """A copy of ``job`` and of its ``then`` jobs with every argv passed through ``wrap``."""
+    return Job(job.name, wrap(job.argv), job.log, then=[wrapped(j, wrap) for j in job.then])
+
+
+def copy_results(done: Job, job: Job) -> None:
+    """``done``'s return codes and times (and its ``then`` jobs') into ``job`` and its own."""
+    job.returncode, job.seconds = done.returncode, done.seconds
+    for a, b in zip(done.then, job.then, strict=True):
+        copy_results(a, b)
 
 
 def child_env() -> dict:
@@ -59,6 +74,8 @@ def run_jobs(jobs: list[Job], *, parallel: int | None = None, quiet: bool = Fals
                 status = "done" if rc == 0 else f"FAILED (exit {rc}; see {job.log})"
                 print(f"  {status}: {job.name} in {job.seconds:.0f}s", file=sys.stderr,
                       flush=True)
+            if rc == 0:
+                pending[:0] = job.then
         running = still
     return jobs
 

@@ -137,10 +137,11 @@ class GridMonitor:
     ``kind``: ``train`` (``items``: ``grid.Run``s; progress from each run's metrics.csv) or
     ``evaluate`` (``items``: ``(run, condition, log)``; progress from the evaluation's log, read
     from where it ended when the phase began). ``every``: seconds between reports (None or
-    <= 0: only the one at the end of the phase)."""
+    <= 0: only the one at the end of the phase). ``stage_eta=False``: no stage ETA (evaluations
+    that run between trainings, whose pace says nothing of when they will all be done)."""
 
-    def __init__(self, kind: str, items, every: float | None, out=None):
-        self.kind, self.every, self.out = kind, every, out
+    def __init__(self, kind: str, items, every: float | None, out=None, stage_eta: bool = True):
+        self.kind, self.every, self.out, self.stage_eta = kind, every, out, stage_eta
         self.t0 = time.perf_counter()
         self._stop = threading.Event()
         self._thread = None
@@ -276,7 +277,9 @@ class GridMonitor:
         if not lines:
             return []
         summary = f"  evaluation: {finished}/{len(self.items)} (run, condition) pairs finished"
-        if known and levels_total:
+        if known and levels_total and not self.stage_eta:
+            summary += f", {levels_done}/{levels_total} levels"
+        elif known and levels_total:
             # (not before a pair finished or a tenth of the levels: until then the pace is
             # mostly the evaluations' start-up)
             elapsed = now - self.t0

@@ -6,7 +6,9 @@
 2. train every method × seed (SMERL's threshold = R_SAC − ε, ε = eps_fraction·|R_SAC|), two runs
    side by side on two cores;
 3. evaluate every run on every evaluation condition of the task (the few-shot selection of the
-   official SMERL repository);
+   official SMERL repository), each run as soon as it is trained (in the slot it trained in,
+   so a long grid's finished runs have their results while the rest trains); this stage then
+   evaluates what is left;
 4. record every latent of SMERL seed 0 on the training task and on one perturbed level;
 5. report: robustness curves, per-latent tables, sub-optimality figure, latent paths.
 
@@ -385,7 +387,8 @@ def _stages(task, preset, root, p, overrides, user_overrides, first, pairs, popu
     run_list = [dataclasses.replace(first[0], evaluate=tuple(conditions)) if pair == ("sac", 0)
                 else grid_runs(root, task, [pair], overrides, r_sac=r_sac,
                                conditions=conditions)[0] for pair in pairs]
-    titles = {"train": f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds",
+    titles = {"train": f"2/5 train {len(p['methods'])} methods x {len(p['seeds'])} seeds "
+                       "(each evaluated as soon as it is trained)",
               "evaluate": f"3/5 evaluate the finished runs on {', '.join(conditions)}"}
     result = sweep.run_grid(run_list, root, backend, header={**header, "r_sac": {task: r_sac}},
                             on_phase=lambda phase, text: (stage(titles[phase]),

@@ -4,8 +4,8 @@
         --seeds=0,1,2 --grid=agent.alpha=1,10 --r_sac=-6.5 --evaluate=all
 
 expands the grid (tasks × methods × grid points × seeds; syntax and run names: launchers/grid.py)
-into runs, each one an ordinary ``launchers.train`` subprocess (then ``launchers.evaluate`` per
-evaluation condition when ``--evaluate`` asks) in its own workdir
+into runs, each one an ordinary ``launchers.train`` subprocess (then, as soon as it is
+trained, ``launchers.evaluate`` per evaluation condition when ``--evaluate`` asks) in its workdir
 ``ROOT/<task>-<method>[-<key>=<value>...]-s<seed>``, and hands them to a backend
 (launchers/backends.py): ``local`` (default: at most ``--parallel`` (= every core) concurrent
 runs, one torch thread each) or ``ray``. The sweep is resumable: run the same command again and
@@ -233,6 +233,10 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
 
     Finished runs are skipped, the others (re)started with ``train --resume``; evaluations of
     finished runs whose ``eval/<condition>.json`` is missing are run (``launchers.evaluate``).
+    A run trained by its own process is evaluated as soon as its training ends, in the slot it
+    trained in, and finished runs that lack evaluations are evaluated before any training: so
+    each run's results exist while the rest of the grid still trains. The evaluate phase then
+    runs what is left (population members, and runs whose evaluation could not run inline).
     ``ROOT/sweep.json`` is written at the start, between the phases and at the end;
     ``on_phase(phase, text)`` announces each phase (``train``, ``evaluate``). The caller holds
     the root (``holding``). ``population_size``: train compatible runs as populations of at
@@ -256,22 +260,46 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
             kinds[run.name] = ("resumed" if os.path.exists(runs.latest_checkpoint(run.workdir))
                                else "trained")
             to_train.append(run)
-        for job, names in _training_jobs(to_train, root, population_size):
+        by_name = {run.name: run for run in run_list}
+        inline: dict[tuple[str, str], pool.Job] = {}  # (run, condition) -> its evaluation job
+
+        def evaluations(run: grid.Run) -> list[pool.Job]:
+            out = []
+            for p in run.evaluate:
+                if not os.path.exists(run.eval_file(p)):
+                    inline[run.name, p] = pool.Job(f"{run.name} eval {p}", run.eval_argv(p),
+                                                   run.log(p))
+                    out.append(inline[run.name, p])
+            return out
+
+        # Finished runs missing evaluations first, then each run's training with its own after.
+        for run in run_list:
+            if run.name in states:
+                jobs += evaluations(run)
+        training = _training_jobs(to_train, root, population_size)
+        for job, names in training:
             members[job.name] = names
             for name in names:
                 states[name] = {"status": "running", "log": job.log}
+            if len(names) == 1:
+                job.then = evaluations(by_name[names[0]])
             jobs.append(job)
         _write_sweep_json(root, {**header, "state": "training"}, run_list, states)
-        processes = (f" in {len(jobs)} processes" if len(jobs) != len(to_train) else "")
+        processes = (f" in {len(training)} processes" if len(training) != len(to_train) else "")
+        conditions = sorted({p for run in run_list for p in run.evaluate})
+        evaluated = (f"; each evaluated on {', '.join(conditions)} once trained"
+                     if conditions else "")
         on_phase("train", f"{len(run_list)} runs in {root}: {len(run_list) - len(to_train)} "
                  f"already finished, {len(to_train)} to train{processes} on "
-                 f"{backend.describe()}")
+                 f"{backend.describe()}{evaluated}")
         if jobs:
-            with progress.GridMonitor("train", to_train, progress_every):
+            with progress.GridMonitor("train", to_train, progress_every), \
+                    progress.GridMonitor("evaluate", [(by_name[name], p, job.log)
+                                                      for (name, p), job in inline.items()],
+                                         progress_every, stage_eta=False):
                 backend.run(jobs)
-        by_name = {run.name: run for run in run_list}
         for job in jobs:
-            for name in members[job.name]:
+            for name in members.get(job.name, ()):
                 ok = runs.is_finished(by_name[name].workdir)  # (a member may fail alone)
                 ok = ok and (job.returncode == 0 or len(members[job.name]) > 1)
                 states[name].update(status=kinds[name] if ok else "FAILED",
@@ -285,6 +313,12 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
             for p in run.evaluate:
                 if st["status"] == "FAILED":
                     st["eval"][p] = "not run"
+                elif (run.name, p) in inline and inline[run.name, p].returncode is not None:
+                    ok = (inline[run.name, p].returncode == 0
+                          and os.path.exists(run.eval_file(p)))
+                    st["eval"][p] = "done" if ok else "FAILED"
+                    if not ok:
+                        st["log"] = inline[run.name, p].log
                 elif os.path.exists(run.eval_file(p)):
                     st["eval"][p] = "skipped"
                 else:
@@ -293,7 +327,9 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
                                                        run.log(p))))
         if any(run.evaluate for run in run_list):
             _write_sweep_json(root, {**header, "state": "evaluating"}, run_list, states)
-            on_phase("evaluate", f"evaluating: {len(eval_jobs)} (run, condition) pairs")
+            ran = sum(job.returncode is not None for job in inline.values())
+            on_phase("evaluate", f"evaluating: {len(eval_jobs)} (run, condition) pairs"
+                     + (f" ({ran} evaluated as their runs finished)" if ran else ""))
             with progress.GridMonitor("evaluate", [(run, p, job.log)
                                                    for run, p, job in eval_jobs],
                                       progress_every):
@@ -347,7 +383,7 @@ def define_flags():
     flags.DEFINE_float("r_sac", None, "R_SAC for every run (sets agent.r_sac; one task only)")
     flags.DEFINE_list("r_sac_from", None, "reproduce roots (r_sac.json) or finished SAC runs "
                       "to read R_SAC from, one per task")
-    flags.DEFINE_list("evaluate", None, "after training, evaluate on these evaluation "
+    flags.DEFINE_list("evaluate", None, "evaluate each run, once trained, on these evaluation "
                       "conditions ('force' = force_<config.eval.force_mode>; 'all' = every "
                       "condition of the task)")
     backends.define_flags(flags, "local: concurrent runs (default every core); local Ray: its "

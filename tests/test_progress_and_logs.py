@@ -276,9 +276,13 @@ def test_reproduce_prints_progress_then_a_short_summary(tmp_path):
                              f"in {root} on local pool, 2 at a time")
     for name in ("sac-s0", "smerl-s0"):  # stage 1 and stage 2, each with its run's lines
         assert any(re.match(rf"^  {name}  \d+/200 env steps \(\d+%\)", ln) for ln in err), name
+    # each run is evaluated as soon as it is trained: within stage 2, before stage 3 begins
+    train = [i for i, ln in enumerate(err) if ln.startswith("== 2/5 train")][0]
     stage = [i for i, ln in enumerate(err) if ln.startswith("== 3/5 evaluate")][0]
     assert any(re.match(r"^  smerl-s0 barrier_plus  +\d+/\d+ levels", ln)
-               for ln in err[stage:])
+               for ln in err[train:stage])
+    assert err[stage + 1] == ("  evaluating: 0 (run, condition) pairs (1 evaluated as their runs "
+                              "finished)"), err[stage:stage + 2]
     # the end: the level-means of the report's aggregate JSONs, where things are, not report.md
     out = proc.stdout
     report_md = open(root / "report" / "report.md").read()

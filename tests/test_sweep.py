@@ -286,6 +286,70 @@ def test_reused_root_with_another_config_is_refused(tmp_path, local_sweep):
         grid.check_existing(plan, {"nav2d-sac-s0": {"overrides": TINY}})
 
 
+def _then_jobs(tmp_path):
+    """A (then A1, A2), B failing (then B1), C: each appends its name to order.txt."""
+    from launchers import pool
+
+    order = tmp_path / "order.txt"
+
+    def job(name, rc=0, then=()):
+        code = f"open({str(order)!r}, 'a').write({name!r} + '\\n'); raise SystemExit({rc})"
+        return pool.Job(name, [sys.executable, "-c", code], str(tmp_path / f"{name}.log"),
+                        then=list(then))
+
+    jobs = [job("A", then=[job("A1"), job("A2")]), job("B", rc=3, then=[job("B1")]), job("C")]
+    return jobs, order
+
+
+@pytest.mark.parametrize("backend", ["local", pytest.param("ray", marks=pytest.mark.ray)])
+def test_then_jobs_run_once_their_job_succeeded_and_never_after_a_failure(tmp_path, backend):
+    if backend == "ray":
+        pytest.importorskip("ray")
+        runner = backends.RayBackend(None, parallel=1)
+    else:
+        runner = backends.LocalBackend(parallel=1)
+    jobs, order = _then_jobs(tmp_path)
+    try:
+        runner.run(jobs)
+    finally:
+        runner.close()
+    ran = order.read_text().split()
+    assert sorted(ran) == ["A", "A1", "A2", "B", "C"]
+    assert ran.index("A") < ran.index("A1") and ran.index("A") < ran.index("A2")
+    if backend == "local":  # the pool starts a job's followers ahead of the jobs still waiting
+        assert ran == ["A", "A1", "A2", "B", "C"]
+    a, b, c = jobs
+    assert [a.returncode, *[j.returncode for j in a.then], b.returncode, c.returncode] == \
+        [0, 0, 0, 3, 0]
+    assert b.then[0].returncode is None  # never started
+
+
+def test_each_run_is_evaluated_as_soon_as_it_is_trained(tmp_path):
+    root = tmp_path / "s"
+    proc = run_sweep(root, "--seeds=0,1", "--parallel=1", "--evaluate=barrier_plus",
+                     config={**TINY, "eval.n_select": 1, "eval.n_report": 1})
+    assert proc.returncode == 0, proc.stderr
+    started = [ln.strip().split(" (log")[0] for ln in proc.stderr.splitlines()
+               if ln.strip().startswith("started")]
+    assert started == [
+        "started nav2d-sac-s0", "started nav2d-sac-s0 eval barrier_plus",
+        "started nav2d-sac-s1", "started nav2d-sac-s1 eval barrier_plus"], proc.stderr
+    assert "evaluating: 0 (run, condition) pairs (2 evaluated as their runs finished)" in \
+        proc.stderr
+    assert {r["name"]: r["eval"] for r in sweep_json(root)["runs"]} == {
+        "nav2d-sac-s0": {"barrier_plus": "done"}, "nav2d-sac-s1": {"barrier_plus": "done"}}
+    # A finished run that lacks an evaluation is evaluated before any training starts.
+    os.remove(root / "nav2d-sac-s1" / "eval" / "barrier_plus.json")
+    shutil.rmtree(root / "nav2d-sac-s0")
+    again = run_sweep(root, "--seeds=0,1", "--parallel=1", "--evaluate=barrier_plus",
+                      config={**TINY, "eval.n_select": 1, "eval.n_report": 1})
+    assert again.returncode == 0, again.stderr
+    started = [ln.strip().split(" (log")[0] for ln in again.stderr.splitlines()
+               if ln.strip().startswith("started")]
+    assert started == ["started nav2d-sac-s1 eval barrier_plus", "started nav2d-sac-s0",
+                       "started nav2d-sac-s0 eval barrier_plus"], again.stderr
+
+
 @pytest.mark.ray
 def test_ray_backend_equals_local_backend(tmp_path, local_sweep):
     pytest.importorskip("ray")
