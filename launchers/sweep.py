@@ -226,6 +226,20 @@ def _training_jobs(run_list: list[grid.Run], root: str, population_size: int | N
     return out
 
 
+def _eval_job(run: grid.Run, condition: str) -> pool.Job:
+    """The ``launchers.evaluate`` job of one (run, condition) pair."""
+    return pool.Job(f"{run.name} eval {condition}", run.eval_argv(condition), run.log(condition))
+
+
+def _record_eval(state: dict, run: grid.Run, condition: str, job: pool.Job) -> None:
+    """Marks ``condition`` done in the run's sweep.json state when its evaluation exited 0 and
+    wrote its file, FAILED (pointing the run's log at the evaluation's) otherwise."""
+    ok = job.returncode == 0 and os.path.exists(run.eval_file(condition))
+    state["eval"][condition] = "done" if ok else "FAILED"
+    if not ok:
+        state["log"] = job.log
+
+
 def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | None = None,
              on_phase=_say, population_size: int | None = None,
              progress_every: float | None = progress.DEFAULT_EVERY) -> dict:
@@ -267,8 +281,7 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
             out = []
             for p in run.evaluate:
                 if not os.path.exists(run.eval_file(p)):
-                    inline[run.name, p] = pool.Job(f"{run.name} eval {p}", run.eval_argv(p),
-                                                   run.log(p))
+                    inline[run.name, p] = _eval_job(run, p)
                     out.append(inline[run.name, p])
             return out
 
@@ -314,17 +327,12 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
                 if st["status"] == "FAILED":
                     st["eval"][p] = "not run"
                 elif (run.name, p) in inline and inline[run.name, p].returncode is not None:
-                    ok = (inline[run.name, p].returncode == 0
-                          and os.path.exists(run.eval_file(p)))
-                    st["eval"][p] = "done" if ok else "FAILED"
-                    if not ok:
-                        st["log"] = inline[run.name, p].log
+                    _record_eval(st, run, p, inline[run.name, p])
                 elif os.path.exists(run.eval_file(p)):
                     st["eval"][p] = "skipped"
                 else:
                     st["eval"][p] = "running"
-                    eval_jobs.append((run, p, pool.Job(f"{run.name} eval {p}", run.eval_argv(p),
-                                                       run.log(p))))
+                    eval_jobs.append((run, p, _eval_job(run, p)))
         if any(run.evaluate for run in run_list):
             _write_sweep_json(root, {**header, "state": "evaluating"}, run_list, states)
             ran = sum(job.returncode is not None for job in inline.values())
@@ -335,10 +343,7 @@ def run_grid(run_list: list[grid.Run], root: str, backend, *, header: dict | Non
                                       progress_every):
                 backend.run([j for _, _, j in eval_jobs])
             for run, p, job in eval_jobs:
-                ok = job.returncode == 0 and os.path.exists(run.eval_file(p))
-                states[run.name]["eval"][p] = "done" if ok else "FAILED"
-                if not ok:
-                    states[run.name]["log"] = job.log
+                _record_eval(states[run.name], run, p, job)
         header.update(state="finished", seconds=time.perf_counter() - t0)
         return _write_sweep_json(root, header, run_list, states)
     except BaseException:
